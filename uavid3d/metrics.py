@@ -1,0 +1,99 @@
+"""The benchmark's metric set (DESIGN.md section 5, ``docs/conventions.md``). numpy only.
+
+Per frame, on valid GT pixels (finite, > 0) inside ``[min_depth, max_depth]`` and inside the
+optional mask:
+
+* ``abs_rel``  = mean(|D - D*| / D*)
+* ``sq_rel``   = mean((D - D*)^2 / D*)          (divides by D*, not D*^2, as monodepth2)
+* ``rmse``     = sqrt(mean((D - D*)^2))
+* ``log_rmse`` = sqrt(mean(ln(D / D*)^2))       (natural log, computed as log of the ratio)
+* ``delta{T}`` = mean(max(D/D*, D*/D) < 1.25^T), T = 1, 2, 3 (strict <)
+* ``fine_delta{T}`` the same with 1.025^T (the paper's fine thresholds)
+
+``aggregate`` is the plain mean over frames (the paper's per-scene number).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+
+import numpy as np
+
+__all__ = ["METRIC_KEYS", "LOWER_IS_BETTER", "compute_metrics", "aggregate", "valid_mask"]
+
+METRIC_KEYS = (
+    "abs_rel",
+    "sq_rel",
+    "rmse",
+    "log_rmse",
+    "delta1",
+    "delta2",
+    "delta3",
+    "fine_delta1",
+    "fine_delta2",
+    "fine_delta3",
+)
+LOWER_IS_BETTER = frozenset({"abs_rel", "sq_rel", "rmse", "log_rmse"})
+
+
+def valid_mask(gt, *, min_depth: float, max_depth: float, mask=None) -> np.ndarray:
+    """Pixels that count: finite GT > 0 inside [min_depth, max_depth] (and ``mask``)."""
+    g = np.asarray(gt)
+    with np.errstate(invalid="ignore"):
+        m = np.isfinite(g) & (g > 0) & (g >= min_depth) & (g <= max_depth)
+    if mask is not None:
+        mk = np.asarray(mask)
+        if mk.shape != g.shape:
+            raise ValueError(f"mask shape {mk.shape} does not match GT shape {g.shape}")
+        m &= mk.astype(bool)
+    return m
+
+
+def compute_metrics(pred, gt, *, min_depth: float, max_depth: float, mask=None) -> dict:
+    """Metrics of a metric depth prediction against GT (both z-depth in metres, same shape).
+
+    Raises ``ValueError`` when the shapes differ, when no GT pixel is valid, or when a
+    prediction at a valid pixel is not a finite positive depth (clamp predictions first, as
+    the benchmark protocol does).
+    """
+    p = np.asarray(pred, dtype=np.float64)
+    g = np.asarray(gt, dtype=np.float64)
+    if p.shape != g.shape:
+        raise ValueError(f"prediction shape {p.shape} does not match GT shape {g.shape}")
+    if not (0 <= min_depth < max_depth):
+        raise ValueError(f"need 0 <= min_depth < max_depth, got {min_depth}, {max_depth}")
+    m = valid_mask(g, min_depth=min_depth, max_depth=max_depth, mask=mask)
+    n = int(np.count_nonzero(m))
+    if n == 0:
+        raise ValueError(
+            f"no valid GT pixel in [{min_depth}, {max_depth}] m: the frame cannot be scored"
+        )
+    p, g = p[m], g[m]
+    if not (np.all(np.isfinite(p)) and np.all(p > 0)):
+        raise ValueError("prediction has non-finite or non-positive depth at valid GT pixels")
+    diff = p - g
+    ratio = p / g
+    log_ratio = np.log(ratio)
+    thresh = np.maximum(ratio, 1.0 / ratio)
+    out = {
+        "abs_rel": float(np.mean(np.abs(diff) / g)),
+        "sq_rel": float(np.mean(diff**2 / g)),
+        "rmse": float(np.sqrt(np.mean(diff**2))),
+        "log_rmse": float(np.sqrt(np.mean(log_ratio**2))),
+    }
+    for T in (1, 2, 3):
+        out[f"delta{T}"] = float(np.mean(thresh < 1.25**T))
+    for T in (1, 2, 3):
+        out[f"fine_delta{T}"] = float(np.mean(thresh < 1.025**T))
+    out["n_pixels"] = n
+    return out
+
+
+def aggregate(per_frame: Iterable[Mapping]) -> dict:
+    """Mean over frames of each metric key (frames weigh equally, as in the paper)."""
+    rows = list(per_frame)
+    if not rows:
+        raise ValueError("no frames to aggregate")
+    out = {k: float(np.mean([r[k] for r in rows])) for k in METRIC_KEYS}
+    out["n_frames"] = len(rows)
+    return out
