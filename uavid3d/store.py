@@ -31,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .errors import InputError
 from .camera import Camera, pose_from_qt, qt_from_pose
 
 __all__ = [
@@ -64,7 +65,7 @@ FRAME_COLUMNS = (
 FRAME_KINDS = ("dense", "sparse")
 
 
-class StoreError(RuntimeError):
+class StoreError(InputError):
     """A dataset file is missing, corrupt or inconsistent; the message names the file."""
 
 
