@@ -5,7 +5,7 @@
   ``argmin_{s,t} sum (s * x_i + t - y_i)^2``, in float64 (use it in disparity space for
   scale- and shift-invariant models).
 * :func:`robust_scale_shift`: the same fit by iteratively reweighted least squares with a
-  Huber or Tukey loss (scale of the residuals from the MAD), for anchors with outliers.
+  Huber or Tukey loss (scale of the residuals from their median absolute value), for anchors with outliers.
 
 All take an optional boolean mask and ignore non-finite values.
 """
@@ -88,7 +88,9 @@ def robust_scale_shift(
     s, t = _solve(x, y, np.ones_like(x))
     for _ in range(iters):
         r = y - (s * x + t)
-        scale = 1.4826 * np.median(np.abs(r - np.median(r)))
+        # MAD about zero, not about the median: a biased start would otherwise give every
+        # point a residual far beyond the scale and zero Tukey weight.
+        scale = 1.4826 * np.median(np.abs(r))
         if scale <= 1e-15 * max(np.abs(y).max(), 1e-300):
             break  # (near) exact fit
         u = np.abs(r) / (c * scale)
@@ -96,6 +98,8 @@ def robust_scale_shift(
             w = np.where(u <= 1, 1.0, 1.0 / np.maximum(u, 1e-300))
         else:
             w = np.where(u < 1, (1 - u * u) ** 2, 0.0)
+        if np.count_nonzero(w) < 2:
+            break  # nothing left to fit: keep the last solution
         s_new, t_new = _solve(x, y, w)
         done = abs(s_new - s) <= 1e-10 * abs(s) + 1e-300 and abs(t_new - t) <= 1e-10 * (
             abs(t) + abs(s) * np.abs(x).mean()
