@@ -18,6 +18,10 @@ from .errors import InputError
 
 # Modules that provide commands, in the order `--help` lists them.
 COMMAND_MODULES = [
+    "uavid3d.data.packed",
+    "uavid3d.data.splits",
+    "uavid3d.bench.submission",
+    "uavid3d.bench.leaderboard",
     "uavid3d.perf",
 ]
 

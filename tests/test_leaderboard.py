@@ -1,0 +1,290 @@
+"""Leaderboard: paper numbers transcribed exactly (checked against the paper's LaTeX), entries
+from real `uavid3d evaluate` output, README/HTML rendering, and the page opened in headless
+Chromium (sorted by its own JavaScript, read back from the DOM)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+import shutil
+import subprocess
+from html.parser import HTMLParser
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from uavid3d.bench.leaderboard import (
+    PAPER_NOTE,
+    add_entry,
+    check_entry,
+    entry_from_results,
+    load_entries,
+    register,
+    render,
+    render_html,
+    render_markdown,
+)
+from uavid3d.errors import InputError
+
+REPO = Path(__file__).resolve().parents[1]
+LB = REPO / "leaderboard"
+FULL = ["abs_rel", "sq_rel", "rmse", "log_rmse", "delta1", "delta2", "delta3",
+        "fine_delta1", "fine_delta2", "fine_delta3"]  # fmt: skip
+
+
+def _paper() -> Path | None:
+    for base in (REPO.parent / "shared" / "paper", Path("/work/shared/paper")):
+        hits = sorted(base.glob("*.txt")) if base.is_dir() else []
+        if hits:
+            return hits[0]
+    return None
+
+
+def _latex_rows(src: str, label: str) -> list[list[str]]:
+    """Data rows (top-level cells) of the tabular of the table labelled ``label``."""
+    i = src.index(f"\\label{{{label}}}")
+    b = src.index("\\begin{tabular}", src.rindex("\\begin{table", 0, i)) + len("\\begin{tabular}")
+    body = src[b : src.rindex("\\end{tabular}", 0, i)]
+    body = body[body.index("\\hline") + len("\\hline") :]
+    rows, cells, cur, depth, j = [], [], "", 0, 0
+    while j < len(body):
+        if body.startswith("\\begin{tabular}", j):
+            depth += 1
+        elif body.startswith("\\end{tabular}", j):
+            depth -= 1
+        if depth == 0 and body.startswith("\\\\", j):
+            rows.append(cells + [cur])
+            cells, cur, j = [], "", j + 2
+            continue
+        if depth == 0 and body[j] == "&":
+            cells.append(cur)
+            cur, j = "", j + 1
+            continue
+        cur += body[j]
+        j += 1
+    return [r for r in rows if len(r) > 1]
+
+
+@pytest.fixture(scope="module")
+def entries():
+    return load_entries(LB)
+
+
+def test_paper_entries_match_the_paper_latex(entries):
+    paper = _paper()
+    if paper is None:
+        pytest.skip("the paper's LaTeX (shared/paper/*.txt) is not beside this checkout")
+    src = paper.read_text()
+    by_id = {e["id"]: e for e in entries}
+    n = 0
+    for eid in ("paper-table-1", "paper-table-2", "paper-table-3", "paper-table-4"):
+        e = by_id[eid]
+        keys = e["metrics"]
+        rows = _latex_rows(src, e["latex_label"])
+        assert len(rows) == len(e["results"]), eid
+        for tex, res in zip(rows, e["results"], strict=True):
+            nums = [float(re.search(r"\d+\.\d+", c).group(0)) for c in tex[-len(keys) :]]
+            assert [res["metrics"][k] for k in keys] == nums, (eid, res["scene"], res.get("label"))
+            n += 1
+    assert n == 20 + 4 + 7 + 21
+
+
+def test_paper_entries_are_marked_everywhere(entries):
+    paper = [e for e in entries if e["source"] == "paper"]
+    assert len(paper) == 4
+    for e in paper:
+        assert e["reported_in_paper"] is True and e["note"] == PAPER_NOTE
+        assert e["protocol_version"] == "paper" and e["uavid3d_version"] is None
+    md = render_markdown(entries)
+    assert md.count(f"**{PAPER_NOTE.capitalize()}.**") == 4
+    page = render_html(entries)
+    assert page.count(PAPER_NOTE.capitalize()) == 4
+    # Table I's TanDepth row on UAVid Germany, as printed in the paper.
+    assert "| UAVid Germany | Depth Anything | tandepth | **0.031** | **0.143** | **2.800** |" in md
+
+
+def test_shipped_readme_and_page_are_rendered_from_the_entries(entries, tmp_path):
+    shutil.copytree(LB / "entries", tmp_path / "entries")
+    md, page = render(tmp_path)
+    assert md.read_text() == (LB / "README.md").read_text(), "run `uavid3d leaderboard render`"
+    assert page.read_text() == (LB / "index.html").read_text(), "run `uavid3d leaderboard render`"
+
+
+def test_page_has_no_network_resources(entries):
+    page = render_html(entries)
+    assert "Content-Security-Policy" in page and "default-src 'none'" in page
+    for pat in (r"""(?:src|href)\s*=\s*["']?(?:https?:)?//""", r"url\(", r"@import", r"<link\b",
+                r"<iframe\b", r"<img\b[^>]*src=[\"'](?!data:)"):  # fmt: skip
+        assert not re.search(pat, page, re.I), pat
+    # The only URL-looking text is the SVG namespace, which is an identifier, not a fetch.
+    assert set(re.findall(r"https?://[^\s\"'<>]+", page)) <= {"http://www.w3.org/2000/svg"}
+
+
+def test_entry_checks_and_html_escaping(entries):
+    e = entry_from_results([{"scene": "s<script>", "method": "tandepth", "abs_rel": 0.1}],
+                           model="m</td><script>alert(1)</script>", command="uavid3d evaluate ...")  # fmt: skip
+    page = render_html(entries + [e])
+    assert "<script>alert(1)</script>" not in page and "&lt;script&gt;alert(1)" in page
+    bad = dict(e, results=[{"scene": "s", "scaling": "x", "metrics": {"abs_rel": float("nan")}}])
+    assert any("finite" in p for p in check_entry(bad))
+    assert any("paper entries need" in p for p in check_entry(dict(e, source="paper")))
+    with pytest.raises(InputError, match="lack \\['model'\\]"):
+        entry_from_results([{"scene": "s", "method": "m", "abs_rel": 0.1}], command="c")
+
+
+def _fake_eval(tmp_path):
+    """A real `uavid3d evaluate` run on a tiny fake dataset."""
+    from uavid3d.data.fake import make_fake_dataset
+    from uavid3d.evaluate import evaluate
+    from uavid3d.store import read_dataset
+
+    gt = make_fake_dataset(tmp_path / "gt", scenes=("alpha", "beta"), frames_per_sequence=2,
+                           size=(16, 32), sparse_every=0)  # fmt: skip
+    pred = tmp_path / "pred"
+    pred.mkdir()
+    rng = np.random.default_rng(0)
+    for sc in read_dataset(gt)[1]:
+        for r in sc.frames:
+            d = sc.load_depth(r.frame_id)
+            np.save(pred / f"{r.frame_id}.npy", (1.0 / np.maximum(d, 1) * rng.uniform(0.9, 1.1, d.shape)).astype(np.float32))
+    out = tmp_path / "out"
+    evaluate(gt, pred, ["reference-lsq", "reference-median"], out, command=["uavid3d", "evaluate", "--data", "gt"])
+    return out
+
+
+def test_add_evaluate_output_then_render(tmp_path):
+    pytest.importorskip("uavid3d.evaluate", reason="uavid3d.evaluate (issue 4) not in this tree")
+    out = _fake_eval(tmp_path)
+    lb = tmp_path / "lb"
+    with pytest.raises(InputError, match="--model"):
+        add_entry(out, lb)
+    dst = add_entry(out, lb, model="Depth Anything (simulated)", board="synthetic")
+    e = json.loads(dst.read_text())
+    assert e["source"] == "uavid3d" and e["command"] == "uavid3d evaluate --data gt"
+    assert e["protocol_version"] == "1.0" and e["uavid3d_version"] and e["date"]
+    assert {(r["scene"], r["scaling"]) for r in e["results"]} == {
+        (s, m) for s in ("alpha", "beta") for m in ("reference-lsq", "reference-median")}
+    assert all(r["n_frames"] == 2 and r["n_failed"] == 0 for r in e["results"])
+    with pytest.raises(InputError, match="exists"):
+        add_entry(out, lb, model="Depth Anything (simulated)", board="synthetic")
+    shutil.copytree(LB / "entries", lb / "entries", dirs_exist_ok=True)
+    md, _ = render(lb)
+    text = md.read_text()
+    # Computed boards come before the paper's tables; counts are shown.
+    assert text.index("## synthetic") < text.index("## Paper, Table I")
+    assert "| alpha | Depth Anything (simulated) | *reference-lsq* |" in text and "| Frames | Unscaled | Fallback |" in text
+
+
+def test_cli_add_and_render(tmp_path, capsys):
+    pytest.importorskip("uavid3d.evaluate", reason="uavid3d.evaluate (issue 4) not in this tree")
+    out = _fake_eval(tmp_path)
+    p = argparse.ArgumentParser()
+    register(p.add_subparsers())
+    lb = tmp_path / "lb"
+    args = p.parse_args(["leaderboard", "add", str(out / "summary.json"), "--dir", str(lb),
+                         "--model", "m", "--command", "uavid3d evaluate ...", "--id", "run1", "--render"])  # fmt: skip
+    assert args.func(args) == 0
+    assert (lb / "entries" / "run1.json").is_file() and (lb / "index.html").is_file()
+    args = p.parse_args(["leaderboard", "render", "--dir", str(tmp_path / "empty")])
+    with pytest.raises(InputError, match="no entries"):
+        args.func(args)
+
+
+# -- headless Chromium ---------------------------------------------------------------------------
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed "
+                                    "(apt-get install -y chromium; CI installs it)")  # fmt: skip
+
+
+def _chromium(tmp_path, *args) -> subprocess.CompletedProcess:
+    profile = tmp_path / "profile"
+    profile.mkdir(exist_ok=True)
+    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+           "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
+           *args]  # fmt: skip
+    return subprocess.run(cmd, capture_output=True, text=True, timeout=90)
+
+
+class _Tables(HTMLParser):
+    """Rows of every table (cell texts), the table attributes, and the body's attributes."""
+
+    def __init__(self):
+        super().__init__()
+        self.tables, self.body, self._cell, self._row = {}, {}, None, None
+        self._cur = None
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if tag == "body":
+            self.body = a
+        elif tag == "table":
+            self._cur = a.get("id")
+            self.tables[self._cur] = {"attrs": a, "head": [], "rows": []}
+        elif tag == "tr" and self._cur:
+            self._row = []
+        elif tag in ("td", "th") and self._row is not None:
+            self._cell = ""
+
+    def handle_endtag(self, tag):
+        if tag in ("td", "th") and self._cell is not None:
+            self._row.append(self._cell.strip())
+            self._cell = None
+        elif tag == "tr" and self._row is not None:
+            t = self.tables[self._cur]
+            if t["head"]:
+                t["rows"].append(self._row)
+            else:
+                t["head"] = self._row
+            self._row = None
+        elif tag == "table":
+            self._cur = None
+
+    def handle_data(self, data):
+        if self._cell is not None:
+            self._cell += data
+
+
+@needs_chromium
+def test_chromium_renders_and_sorts_the_table(entries, tmp_path):
+    shutil.copytree(LB / "entries", tmp_path / "entries")
+    _, page = render(tmp_path)
+    static = _Tables()
+    static.feed(page.read_text())
+    tid = next(t for t in static.tables if "table-I" in t and "table-II" not in t)
+    col = static.tables[tid]["head"].index("RMSE↓")
+    res = _chromium(tmp_path, "--dump-dom", f"{page.as_uri()}#sort={tid}:{col}:desc")
+    assert res.returncode == 0, res.stderr[-2000:]
+    dom = _Tables()
+    dom.feed(res.stdout)
+    assert dom.body.get("data-ready") == "1", "the page's script did not run"
+    t = dom.tables[tid]
+    assert t["attrs"].get("data-sorted") == f"{col}:desc"
+    rmse = [float(r[col]) for r in t["rows"]]
+    assert len(rmse) == 20 and rmse == sorted(rmse, reverse=True)
+    # The rendered rows are the entry's numbers: the worst RMSE of Table I is Chilia / Fixed.
+    top = t["rows"][0]
+    assert top[:3] == ["UFO Depth Chilia", "Depth Anything", "fixed"] and top[col] == "67.528"
+    table1 = next(e for e in entries if e["id"] == "paper-table-1")
+    shown = {(r[0], r[1], r[2]): r[3:3 + 10] for r in t["rows"]}
+    for r in table1["results"]:
+        assert shown[(r["scene"], r["model"], r["scaling"])] == [f"{r['metrics'][k]:.3f}" for k in FULL]
+    # Every board is there, with its plots.
+    assert len(dom.tables) == len({e.get("board") for e in entries})
+    assert res.stdout.count("<svg") >= 2 * 4
+
+
+@needs_chromium
+def test_chromium_screenshot(tmp_path):
+    shutil.copytree(LB / "entries", tmp_path / "entries")
+    _, page = render(tmp_path)
+    shot = tmp_path / "shot.png"
+    res = _chromium(tmp_path, "--window-size=1400,1800", "--hide-scrollbars", f"--screenshot={shot}", page.as_uri())
+    assert res.returncode == 0, res.stderr[-2000:]
+    data = shot.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 50_000
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape[:2] == (1800, 1400) and img.std() > 10  # not a blank page

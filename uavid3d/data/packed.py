@@ -1,0 +1,257 @@
+"""Packed HDF5 shards: one file per scene for fast reading (``uavid3d pack ROOT``).
+
+Layout of ``<packed_dir>/<scene>.h5`` (default ``packed_dir`` = ``ROOT/packed``, outside the
+scene folders so the scene manifests stay as they are)::
+
+    attrs   format = "uavid3d-packed/1", scene_id, scene_json (scene.json text),
+            frames_csv (frames.csv text), manifest_sha256 (of the scene's MANIFEST.json
+            at packing time), uavid3d_version
+    frame_id  (N,) str
+    rgb       (N, H, W, 3) uint8, one chunk per frame
+    depth     (N, H, W) uint16 (png16 scenes, metres = value / depth_scale) or float32 (npy
+              scenes), one chunk per frame
+
+Depth is kept in its stored encoding and decoded exactly as the file layout decodes it, so both
+layouts give the same samples bit for bit. A shard is self-contained (metadata included), so the
+scene folders are not needed to read it; when they are present, a shard whose manifest hash
+differs from the scene's is refused as stale. Handles open lazily, once per process: a
+``DataLoader`` worker (forked or spawned) opens its own (HDF5 handles must not cross a fork).
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import csv
+import hashlib
+import io
+import json
+import os
+import tempfile
+from pathlib import Path
+
+__all__ = ["FORMAT", "shard_path", "pack_scene", "pack_dataset", "PackedScene", "register"]
+
+FORMAT = "uavid3d-packed/1"
+COMPRESSIONS = ("none", "lzf", "gzip")
+
+
+def shard_path(packed_dir, scene_id: str) -> Path:
+    return Path(packed_dir) / f"{scene_id}.h5"
+
+
+def _sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def pack_scene(scene_dir, out_path, *, compression: str = "none", check: bool = True) -> Path:
+    """Pack one published scene into ``out_path`` (written atomically: temp file, then rename).
+
+    ``check`` verifies the scene's checksums first, so a shard never freezes a corrupt file.
+    ``compression``: ``none`` (fastest to read; the default), ``lzf`` or ``gzip``.
+    """
+    import h5py
+    import numpy as np
+
+    from .. import __version__
+    from ..store import StoreError, read_scene, verify
+
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
+    scene_dir, out_path = Path(scene_dir), Path(out_path)
+    if check:
+        problems = verify(scene_dir)
+        if problems:
+            raise StoreError(f"{scene_dir}: not packed, checksums fail: " + "; ".join(problems[:10]))
+    scene = read_scene(scene_dir)
+    meta = scene.meta
+    H, W = meta.image_size
+    n = len(scene.frames)
+    depth_dtype = np.uint16 if meta.depth_format == "png16" else np.float32
+    comp = None if compression == "none" else compression
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{out_path.name}.", suffix=".tmp", dir=out_path.parent)
+    os.close(fd)
+    try:
+        with h5py.File(tmp, "w") as f:
+            f.attrs["format"] = FORMAT
+            f.attrs["scene_id"] = meta.scene_id
+            f.attrs["scene_json"] = (scene_dir / "scene.json").read_text()
+            f.attrs["frames_csv"] = (scene_dir / "frames.csv").read_text()
+            f.attrs["manifest_sha256"] = _sha256(scene_dir / "MANIFEST.json")
+            f.attrs["uavid3d_version"] = __version__
+            f.create_dataset("frame_id", data=[r.frame_id for r in scene.frames],
+                             dtype=h5py.string_dtype())  # fmt: skip
+            rgb = f.create_dataset("rgb", (n, H, W, 3), np.uint8, chunks=(1, H, W, 3),
+                                   compression=comp)  # fmt: skip
+            dep = f.create_dataset("depth", (n, H, W), depth_dtype, chunks=(1, H, W),
+                                   compression=comp)  # fmt: skip
+            for i, r in enumerate(scene.frames):
+                rgb[i] = scene.load_rgb(r.frame_id)
+                dep[i] = _raw_depth(scene, r.frame_id, depth_dtype)
+        os.replace(tmp, out_path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+    return out_path
+
+
+def _raw_depth(scene, frame_id, dtype):
+    """The depth map in its stored encoding (uint16 as in the PNG, or float32)."""
+    import cv2
+    import numpy as np
+
+    from ..store import StoreError
+
+    if dtype == np.float32:
+        return scene.load_depth(frame_id)
+    p = scene.depth_path(frame_id)
+    img = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if img is None or img.dtype != np.uint16 or img.shape != tuple(scene.meta.image_size):
+        raise StoreError(f"{p}: not a {scene.meta.image_size} uint16 depth PNG")
+    return img
+
+
+def pack_dataset(root, out_dir=None, *, scenes=None, compression: str = "none",
+                 overwrite: bool = False, progress: bool = False) -> list[Path]:  # fmt: skip
+    """Pack every scene of the dataset at ``root`` (or the named ``scenes``). A shard that is
+    already up to date (same manifest hash) is kept unless ``overwrite``."""
+    from ..store import StoreError
+
+    root = Path(root)
+    out_dir = Path(out_dir) if out_dir is not None else root / "packed"
+    index_path = root / "dataset.json"
+    if not index_path.exists():
+        from .dataset import HOW_TO_GET, DatasetNotFoundError
+
+        raise DatasetNotFoundError(f"{index_path}: missing; nothing to pack. {HOW_TO_GET}")
+    all_scenes = json.loads(index_path.read_text()).get("scenes", [])
+    todo = list(scenes) if scenes else all_scenes
+    unknown = sorted(set(todo) - set(all_scenes))
+    if unknown:
+        raise StoreError(f"{index_path}: no scene(s) {unknown}; scenes: {all_scenes}")
+    it = todo
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(todo, desc="pack", unit="scene")
+    out = []
+    for s in it:
+        dst = shard_path(out_dir, s)
+        if not overwrite and dst.exists() and _shard_is_current(dst, root / s):
+            out.append(dst)
+            continue
+        out.append(pack_scene(root / s, dst, compression=compression))
+    return out
+
+
+def _shard_is_current(shard, scene_dir) -> bool:
+    import h5py
+
+    try:
+        with h5py.File(shard, "r") as f:
+            return f.attrs.get("manifest_sha256") == _sha256(Path(scene_dir) / "MANIFEST.json")
+    except (OSError, FileNotFoundError):
+        return False
+
+
+class PackedScene:
+    """Read side of a shard: metadata on construction (file closed again), arrays through a
+    handle opened lazily once per process."""
+
+    layout = "packed"
+
+    def __init__(self, path, *, scene_dir=None):
+        import h5py
+
+        from ..store import FrameRecord, SceneMeta, StoreError
+
+        self.path = Path(path)
+        try:
+            with h5py.File(self.path, "r") as f:
+                fmt = f.attrs.get("format")
+                if fmt != FORMAT:
+                    raise StoreError(f"{self.path}: not a uavid3d shard (format {fmt!r}, want {FORMAT!r})")
+                meta = SceneMeta.from_json(json.loads(f.attrs["scene_json"]), name=f"{self.path}:scene.json")
+                text = f.attrs["frames_csv"]
+                digest = f.attrs["manifest_sha256"]
+                ids = [s.decode() if isinstance(s, bytes) else s for s in f["frame_id"][()]]
+                shapes = (f["rgb"].shape, f["depth"].shape)
+        except OSError as e:
+            raise StoreError(f"{self.path}: unreadable shard ({e})") from e
+        H, W = meta.image_size
+        self.frames = []
+        for i, row in enumerate(csv.DictReader(io.StringIO(text)), start=2):
+            try:
+                self.frames.append(FrameRecord.from_row(row, W, H))
+            except (KeyError, ValueError, TypeError) as e:
+                raise StoreError(f"{self.path}: frames_csv line {i}: {e}") from e
+        if ids != [r.frame_id for r in self.frames] or shapes != ((len(ids), H, W, 3), (len(ids), H, W)):
+            raise StoreError(f"{self.path}: frame ids or array shapes disagree with its frames_csv")
+        if scene_dir is not None and (Path(scene_dir) / "MANIFEST.json").exists():
+            if _sha256(Path(scene_dir) / "MANIFEST.json") != digest:
+                raise StoreError(
+                    f"{self.path}: stale shard, the scene {scene_dir} changed since packing; "
+                    f"run `uavid3d pack {Path(scene_dir).parent} --overwrite`"
+                )
+        self.meta = meta
+        self._row = {fid: i for i, fid in enumerate(ids)}
+        self._f = None
+        self._pid = None
+
+    def _handle(self):
+        import h5py
+
+        if self._f is None or self._pid != os.getpid():
+            # A handle inherited through fork is not ours to use (nor to close).
+            self._f = h5py.File(self.path, "r", rdcc_nbytes=0)
+            self._pid = os.getpid()
+        return self._f
+
+    def rgb(self, frame_id: str):
+        return self._handle()["rgb"][self._row[frame_id]]
+
+    def depth(self, frame_id: str):
+        import numpy as np
+
+        raw = self._handle()["depth"][self._row[frame_id]]
+        if raw.dtype == np.uint16:
+            # Same arithmetic as store.decode_depth_png, so both layouts agree bit for bit.
+            return (raw.astype(np.float32) / np.float32(self.meta.depth_scale)).astype(np.float32)
+        return raw.astype(np.float32, copy=False)
+
+    def close(self) -> None:
+        if self._f is not None and self._pid == os.getpid():
+            self._f.close()
+        self._f = None
+
+    def __getstate__(self):
+        d = dict(self.__dict__)
+        d["_f"], d["_pid"] = None, None
+        return d
+
+
+# -- CLI ---------------------------------------------------------------------------------------
+def register(sub) -> None:
+    p = sub.add_parser(
+        "pack",
+        help="pack each scene into one HDF5 shard for fast loading",
+        description="Pack each scene of a dataset into ROOT/packed/<scene>.h5 (one chunk per "
+        "frame). The loader reads shards and files alike; up-to-date shards are kept.",
+    )
+    p.add_argument("root", help="dataset root (holds dataset.json)")
+    p.add_argument("--out", help="shard folder (default ROOT/packed)")
+    p.add_argument("--scene", action="append", help="pack only this scene (repeatable)")
+    p.add_argument("--compression", choices=COMPRESSIONS, default="none",
+                   help="chunk compression (default none: fastest to read)")  # fmt: skip
+    p.add_argument("--overwrite", action="store_true", help="repack up-to-date shards too")
+    p.set_defaults(func=_main)
+
+
+def _main(args: argparse.Namespace) -> int:
+    paths = pack_dataset(args.root, args.out, scenes=args.scene, compression=args.compression,
+                         overwrite=args.overwrite, progress=True)  # fmt: skip
+    for p in paths:
+        print(p)
+    return 0
