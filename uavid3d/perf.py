@@ -20,7 +20,7 @@ __all__ = ["benchmark", "run", "median_ms", "register"]
 
 _BENCHMARKS: dict[str, Callable[..., dict]] = {}
 # Modules whose import registers more benchmarks (kept here so `perf` finds them all).
-PROVIDERS: list[str] = ["uavid3d.data.perf"]
+PROVIDERS: list[str] = ["uavid3d.scaling.perf", "uavid3d.data.perf"]
 
 
 def benchmark(name: str):

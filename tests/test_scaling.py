@@ -1,0 +1,196 @@
+"""Scale-recovery methods: on an exactly affine-warped disparity each method recovers the GT to
+float precision (the warp is the truth); fallbacks are named; refusals are clear; registry."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from uavid3d.camera import Camera, look_at
+from uavid3d.errors import InputError
+from uavid3d.gdem import TileStore, WorldFrame
+from uavid3d.scaling import Frame, get_method, list_methods, parse_method_spec
+from uavid3d.scaling.analytic import AnalyticScene, city, pixel_points, render, ssi_prediction
+
+CAM = Camera.from_fov(72, 256, 128)
+S, T = 0.013, 0.0021  # disp = S * rel + T
+CAL = {"format": "uavid3d-calibration", "scale": S, "shift": T}
+CAL_OFF = {"format": "uavid3d-calibration", "scale": S * 1.3, "shift": T * 0.5}
+FR = WorldFrame("EPSG:32632", (0.0, 0.0, 0.0), "EGM2008")
+RANGE = (30.0, 150.0)
+
+
+def view(h=45.0, pitch=45.0, x=3.0, y=-2.0, z0=0.0):
+    C = np.array([x, y, z0 + h])
+    p = np.radians(pitch)
+    return look_at(C, C + [0.1, np.cos(p), -np.sin(p)])
+
+
+def max_rel_err(res, gt, rng=RANGE):
+    m = (gt >= rng[0]) & (gt <= rng[1])
+    return float(np.max(np.abs(res.depth[m] - gt[m]) / gt[m]))
+
+
+@pytest.fixture(scope="module")
+def slope_world(tmp_path_factory):
+    """A 6 % slope seen from 45 m: exact depth, rel, and GDEM tiles whose points are the
+    ground seen at the pixel centres (so every anchor carries its pixel's exact depth)."""
+    scene = AnalyticScene(z0=0.0, slope=(0.01, 0.06))
+    Tw = view(h=45.0)
+    depth, ground = render(CAM, Tw, scene)
+    pts = pixel_points(CAM, Tw, depth, ground)
+    tiles = TileStore.write(tmp_path_factory.mktemp("t"), pts, frame=FR, tile_size=50.0)
+    agl = 45.0 - float(scene.ground_z(3.0, -2.0))
+    return Tw, depth, ssi_prediction(depth, scale=S, shift=T), tiles, agl
+
+
+def test_reference_and_fixed_recover_exact_warp(slope_world):
+    Tw, depth, rel, tiles, agl = slope_world
+    f = Frame(CAM, Tw, agl=agl, depth_range=RANGE, gt_depth=depth)
+    for name, kw in (("reference-lsq", {}), ("fixed", {"calibration": CAL})):
+        r = get_method(name, **kw).recover(rel, f)
+        assert r.ok and r.fallback is None
+        assert r.scale == pytest.approx(S, rel=1e-6) and r.shift == pytest.approx(T, rel=1e-5)
+        assert max_rel_err(r, depth) < 1e-6  # float32 rel and output
+    # reference-median works in depth space: a pure scale of a relative depth.
+    f2 = Frame(CAM, Tw, depth_range=RANGE, gt_depth=depth, kind="relative-depth")
+    r = get_method("reference-median").recover((depth / 7.5).astype(np.float32), f2)
+    assert r.scale == pytest.approx(7.5, rel=1e-6) and max_rel_err(r, depth) < 1e-6
+
+
+def test_tandepth_recovers_exact_warp_on_a_slope(slope_world):
+    Tw, depth, rel, tiles, agl = slope_world
+    f = Frame(CAM, Tw, agl=agl, depth_range=RANGE, tiles=tiles)
+    for name in ("tandepth", "tandepth-robust"):
+        # A poor calibration only affects the CSF's rough scaling, not the result.
+        r = get_method(name, calibration=CAL_OFF).recover(rel, f)
+        assert r.ok and r.fallback is None, r.reason
+        assert r.n_anchors > 1000
+        assert max_rel_err(r, depth) < 2e-6, name  # float32 tiles and z-buffer
+    # camera-height assumes flat ground: on a 6 % slope it is biased.
+    ch = get_method("camera-height", calibration=CAL).recover(rel, f)
+    assert ch.ok and max_rel_err(ch, depth) > 0.05
+
+
+def test_camera_height_recovers_exact_warp_on_flat_ground():
+    Tw = view(h=45.0)
+    depth, _ = render(CAM, Tw, AnalyticScene())
+    rel = ssi_prediction(depth, scale=S, shift=T)
+    f = Frame(CAM, Tw, agl=45.0, depth_range=RANGE)
+    r = get_method("camera-height", calibration=CAL_OFF).recover(rel, f)
+    assert r.ok and r.fallback is None
+    assert max_rel_err(r, depth) < 1e-6
+    # Roll and heading change nothing for an exact h*.
+    Tr = look_at([3, -2, 45.0], [40, 40, 0.0], up=(0.2, 0, 1))
+    depth_r, _ = render(CAM, Tr, AnalyticScene())
+    r = get_method("camera-height", calibration=CAL).recover(
+        ssi_prediction(depth_r, scale=S, shift=T), Frame(CAM, Tr, agl=45.0, depth_range=RANGE)
+    )
+    assert max_rel_err(r, depth_r) < 1e-6
+
+
+def test_methods_with_boxes_stay_exact_where_csf_removes_them(tmp_path):
+    # Buildings on flat ground; GDEM points on the ground under everything (a DTM): the
+    # projector's occlusion test and the CSF mask must keep roof pixels out of the fit.
+    scene = city(3, n=40, extent=150, y0=20)
+    Tw = view(h=45.0)
+    depth, ground = render(CAM, Tw, scene)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([-300, -50], [300, 300], (200_000, 2))
+    tiles = TileStore.write(tmp_path, np.c_[xy, np.zeros(len(xy))], frame=FR)
+    rel = ssi_prediction(depth, scale=S, shift=T)
+    f = Frame(CAM, Tw, agl=45.0, depth_range=RANGE, tiles=tiles)
+    with_csf = get_method("tandepth", calibration=CAL).recover(rel, f)
+    no_csf = get_method("tandepth", calibration=CAL, use_csf=False).recover(rel, f)
+    ch = get_method("camera-height", calibration=CAL).recover(rel, f)
+    # Anchors sit at sub-pixel positions and CSF keeps a few roof-edge pixels, so not
+    # float-exact, but close; without CSF the occluded ground behind buildings leaks in.
+    e_csf, e_no = max_rel_err(with_csf, depth), max_rel_err(no_csf, depth)
+    assert e_csf < 2e-3 and ch.ok and max_rel_err(ch, depth) < 1e-3
+    assert e_no > 3 * e_csf
+
+
+def test_fallbacks_are_named_and_failures_counted(slope_world):
+    Tw, depth, rel, tiles, agl = slope_world
+    no_tiles = Frame(CAM, Tw, agl=agl, depth_range=RANGE)
+    r = get_method("tandepth", calibration=CAL).recover(rel, no_tiles)
+    assert r.ok and r.fallback == "camera-height" and "no GDEM tiles" in r.reason
+    r = get_method("tandepth", calibration=CAL, min_anchors=10**9).recover(
+        rel, Frame(CAM, Tw, agl=agl, depth_range=RANGE, tiles=tiles)
+    )
+    assert r.fallback == "camera-height" and "anchors" in r.reason
+    # No AGL anywhere: tandepth cannot run its CSF, camera-height cannot build h*: fixed.
+    r = get_method("tandepth", calibration=CAL).recover(rel, Frame(CAM, Tw, depth_range=RANGE))
+    assert r.ok and r.fallback == "camera-height>fixed" and "no AGL" in r.reason
+    r = get_method("tandepth", calibration=CAL, fallback=None).recover(rel, no_tiles)
+    assert not r.ok and r.depth is None and r.fallback is None
+
+
+def test_robust_variant_survives_a_failed_segmentation(slope_world):
+    Tw, depth, rel, tiles, agl = slope_world
+    f = Frame(CAM, Tw, agl=agl, depth_range=RANGE, tiles=tiles)
+    broken = {"max_cloth_nodes": 1}  # CSF refuses: the segmentation fails
+    r = get_method("tandepth", calibration=CAL, csf=broken).recover(rel, f)
+    # The chain tandepth -> camera-height (needs the CSF too) -> fixed, all named.
+    assert r.fallback == "camera-height>fixed" and "fell back to camera-height" in r.reason
+    r = get_method("tandepth-robust", calibration=CAL, csf=broken).recover(rel, f)
+    assert r.ok and r.fallback == "unmasked-anchors" and "robust fit on all" in r.reason
+    assert max_rel_err(r, depth) < 2e-6
+
+
+def test_agl_from_tiles_when_the_frame_has_none(tmp_path):
+    # Without frame.agl, AGL comes from the GDEM below the camera (needs grid.npz: via prepare),
+    # covered in test_gdem; here the method must at least not invent one.
+    Tw = view()
+    depth, _ = render(CAM, Tw, AnalyticScene())
+    rel = ssi_prediction(depth, scale=S, shift=T)
+    r = get_method("camera-height", calibration=CAL, fallback=None).recover(
+        rel, Frame(CAM, Tw, depth_range=RANGE)
+    )
+    assert not r.ok and "no AGL" in r.reason
+
+
+def test_temporal_smoothing_is_exact_on_a_consistent_video(slope_world):
+    Tw, depth, rel, tiles, agl = slope_world
+    m = get_method("tandepth-temporal", calibration=CAL, alpha=0.3)
+    for i in range(4):
+        # Each frame normalised differently (as SSI models do): the smoothing must undo it.
+        a, b = 1.0 + 0.3 * i, -0.2 * i
+        f = Frame(CAM, Tw, agl=agl, depth_range=RANGE, tiles=tiles, sequence="s", index=i)
+        r = m.recover(rel * a + b, f)
+        assert r.ok and max_rel_err(r, depth) < 2e-6
+    # Noisy per-frame fits are damped: EMA of a jump.
+    r_raw = get_method("tandepth", calibration=CAL).recover(rel, f)
+    assert r_raw.ok
+
+
+def test_refusals_and_registry():
+    assert {"reference-median", "reference-lsq", "fixed", "camera-height", "tandepth",
+            "tandepth-robust", "temporal", "tandepth-temporal"} <= set(list_methods())  # fmt: skip
+    with pytest.raises(InputError, match="uavid3d calibrate"):
+        get_method("fixed")
+    with pytest.raises(InputError, match="uavid3d calibrate"):
+        get_method("tandepth")
+    with pytest.raises(InputError, match="not found"):
+        get_method("fixed", calibration="/no/such/calib.json")
+    with pytest.raises(InputError, match="unknown scaling method"):
+        get_method("nope")
+    with pytest.raises(InputError, match="no parameter"):
+        get_method("reference-lsq", bogus=1)
+    with pytest.raises(InputError, match="gt_depth"):
+        get_method("reference-lsq").recover(np.ones((4, 4)), Frame(CAM, np.eye(4)))
+    assert parse_method_spec("tandepth:csf.size=full,min_anchors=20") == (
+        "tandepth",
+        {"csf": {"size": "full"}, "min_anchors": 20},
+    )
+    m = get_method("tandepth", calibration=CAL, csf={"size": "full"})
+    assert m.csf.size is None and m.params()["csf"]["size"] is None
+
+
+def test_nonpositive_disparity_policy():
+    Tw = view()
+    depth, _ = render(CAM, Tw, AnalyticScene())
+    rel = ssi_prediction(depth, scale=S, shift=T)
+    rel[:5] = -1e3  # aligned disparity < 0
+    r = get_method("fixed", calibration=CAL).recover(rel, Frame(CAM, Tw, depth_range=RANGE))
+    assert np.all(r.depth[:5] == RANGE[1]) and np.all(np.isfinite(r.depth))

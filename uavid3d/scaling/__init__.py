@@ -1,0 +1,46 @@
+"""Scale-recovery methods: one module per method and a registry.
+
+>>> from uavid3d.scaling import get_method, Frame
+>>> m = get_method("tandepth", calibration="calib.json")      # doctest: +SKIP
+>>> res = m.recover(rel_disparity, Frame(camera, cam_from_world, agl=45.0, tiles=tiles))  # doctest: +SKIP
+>>> res.depth, res.scale, res.shift, res.n_anchors, res.fallback                          # doctest: +SKIP
+
+Methods: ``reference-median``, ``reference-lsq`` (offline, need GT), ``fixed``,
+``camera-height``, ``tandepth``, ``tandepth-robust``, ``temporal`` / ``tandepth-temporal``.
+"""
+
+from .base import (
+    DISPARITY_POLICY,
+    PRED_KINDS,
+    Calibration,
+    Frame,
+    Method,
+    ScaleResult,
+    aligned_to_depth,
+    frame_agl,
+    frame_disparity,
+    get_method,
+    list_methods,
+    load_calibration,
+    parse_method_spec,
+    register_method,
+    to_disparity,
+)
+
+__all__ = [
+    "Frame",
+    "ScaleResult",
+    "Method",
+    "Calibration",
+    "load_calibration",
+    "get_method",
+    "list_methods",
+    "parse_method_spec",
+    "register_method",
+    "aligned_to_depth",
+    "to_disparity",
+    "frame_disparity",
+    "frame_agl",
+    "PRED_KINDS",
+    "DISPARITY_POLICY",
+]

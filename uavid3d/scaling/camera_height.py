@@ -1,0 +1,106 @@
+"""``camera-height``: the paper's adaptation of height-based scaling to scale- and
+shift-invariant models (section "Adapting Camera Height Scaling"), made geometrically exact.
+
+The flat-ground disparity ``h*`` comes from per-pixel ray/plane intersection in z-depth, using
+pitch and roll from the pose and the AGL (:func:`uavid3d.ground.flat_ground_disparity`), where
+the paper builds it per row from ``h / cos(alpha_r)``. Ground pixels are those with a normal
+close to vertical *and* in the adapted-CSF ground mask (paper: normals, augmented by CSF); the
+fit is least squares of the relative disparity against ``h*`` on them, restricted to the depth
+range. When it cannot scale a frame it says why and uses its named fallback (``fixed``)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..ground import GroundError, flat_ground_disparity, normals_ground_mask
+from .base import (
+    Frame,
+    Method,
+    ScaleResult,
+    accepted,
+    aligned_to_depth,
+    frame_agl,
+    frame_disparity,
+    get_method,
+    load_calibration,
+    register_method,
+)
+from .common import FitError, as_csf_params, csf_mask, fit, in_range
+
+
+@dataclass
+class _Fallback:
+    """Mixin: build the named fallback lazily with the parameters it shares."""
+
+    def _fallback_result(self, rel, frame, reason: str) -> ScaleResult:
+        if not self.fallback:
+            return ScaleResult.failed(self.name, reason)
+        fb = getattr(self, "_fb", None)
+        if fb is None:
+            fb = get_method(self.fallback, **accepted(self.fallback, self._shared()))
+            self._fb = fb
+        r = fb.recover(rel, frame)
+        # A chain is named in full: "camera-height>fixed" = camera-height fell back to fixed.
+        r.fallback = fb.name if not r.fallback else f"{fb.name}>{r.fallback}"
+        r.reason = f"{reason}; fell back to {fb.name}" + (f" ({r.reason})" if r.reason else "")
+        r.method = self.name
+        if not r.ok:
+            r.fallback = None
+        return r
+
+    def _shared(self) -> dict:
+        return {"calibration": self.calibration, "csf": self.csf}
+
+
+@register_method
+@dataclass
+class CameraHeight(_Fallback, Method):
+    """Parameters: ``calibration`` (rough scaling of the CSF), ``csf`` (CSFParams or dict),
+    ``use_csf``/``use_normals``, ``max_normal_angle`` (deg), ``min_pixels``, ``fallback``."""
+
+    name = "camera-height"
+    calibration: object = None
+    csf: object = None
+    use_csf: bool = True
+    use_normals: bool = True
+    max_normal_angle: float = 25.0
+    min_pixels: int = 50
+    fallback: str | None = "fixed"
+
+    def __post_init__(self):
+        self.calibration = load_calibration(self.calibration)
+        self.csf = as_csf_params(self.csf)
+
+    def ground(self, x, frame: Frame, agl: float) -> np.ndarray:
+        """Ground pixels: normals (on the rough metric depth) and CSF, as configured."""
+        cal = self.calibration
+        m = np.isfinite(x)
+        if self.use_csf:
+            m &= csf_mask(x, frame, agl, cal, self.csf).mask
+        if self.use_normals:
+            rough = cal.scale * x + cal.shift
+            depth = np.where(rough > 0, 1.0 / np.where(rough > 0, rough, 1.0), 0.0)
+            m &= normals_ground_mask(depth, frame.camera, frame.cam_from_world,
+                                     max_angle_deg=self.max_normal_angle, size=self.csf.size)  # fmt: skip
+        return m
+
+    def recover(self, rel, frame: Frame) -> ScaleResult:
+        x = frame_disparity(rel, frame)
+        agl = frame_agl(frame)
+        if not np.isfinite(agl):
+            return self._fallback_result(rel, frame, "no AGL for the frame")
+        hstar = flat_ground_disparity(frame.camera, frame.cam_from_world, agl)
+        try:
+            g = self.ground(x, frame, agl)
+        except GroundError as e:
+            return self._fallback_result(rel, frame, f"ground segmentation failed: {e}")
+        with np.errstate(divide="ignore"):
+            m = g & (hstar > 0) & in_range(1.0 / hstar, frame.depth_range)
+        try:
+            s, t, n = fit(x, hstar, m, min_points=self.min_pixels)
+        except FitError as e:
+            return self._fallback_result(rel, frame, f"camera-height fit: {e}")
+        return ScaleResult(aligned_to_depth(s * x + t, frame.depth_range[1]), s, t, n,
+                           method=self.name, info={"agl": agl})  # fmt: skip

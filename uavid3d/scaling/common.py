@@ -1,0 +1,87 @@
+"""Pieces shared by the online methods: CSF parameters from a method's fields, the per-frame
+CSF mask (computed once per frame and prediction, whichever method asks first), range masks
+and the disparity fit."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from ..align import DegenerateFitError, lsq_scale_shift, robust_scale_shift
+from ..ground import CSFParams, GroundError, GroundResult, csf_ground_mask
+from .base import Calibration, Frame
+
+__all__ = ["as_csf_params", "csf_mask", "in_range", "fit", "FitError"]
+
+
+class FitError(Exception):
+    """The fit gave no usable (s, t): too few points, degenerate, or s <= 0."""
+
+
+def as_csf_params(p) -> CSFParams:
+    """CSFParams from None, a dict (e.g. from ``csf.size=null`` on the command line) or
+    CSFParams. ``size`` may be "full"/None for the paper's full-resolution CSF."""
+    if p is None:
+        return CSFParams()
+    if isinstance(p, CSFParams):
+        return p
+    d = dict(p)
+    if "size" in d:
+        s = d["size"]
+        d["size"] = None if s in (None, "full", "none") else tuple(int(v) for v in s)
+    known = {f.name for f in dataclasses.fields(CSFParams)}
+    bad = set(d) - known
+    if bad:
+        from ..errors import InputError
+
+        raise InputError(f"unknown CSF parameter(s) {sorted(bad)}; known: {sorted(known)}")
+    return CSFParams(**d)
+
+
+def csf_mask(x: np.ndarray, frame: Frame, agl: float, calibration: Calibration,
+             params: CSFParams) -> GroundResult:  # fmt: skip
+    """The adapted-CSF ground mask of disparity-like ``x``, memoised in ``frame.cache`` (keyed
+    by the parameters; the array is compared by identity)."""
+    key = ("csf", params, calibration.scale, calibration.shift, float(agl), frame.depth_range)
+    hit = frame.cache.get(key)
+    if hit is not None and hit[0] is x:
+        if isinstance(hit[1], GroundError):
+            raise hit[1]
+        return hit[1]
+    try:
+        res = csf_ground_mask(x, frame.camera, frame.cam_from_world, agl,
+                              s_bar=calibration.scale, t_bar=calibration.shift, params=params,
+                              max_depth=frame.depth_range[1])  # fmt: skip
+    except GroundError as e:
+        frame.cache[key] = (x, e)
+        raise
+    frame.cache[key] = (x, res)
+    return res
+
+
+def in_range(depth, depth_range) -> np.ndarray:
+    d = np.asarray(depth)
+    lo, hi = depth_range
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(d) & (d >= lo) & (d <= hi) & (d > 0)
+
+
+def fit(x, y, mask, *, robust: str | None = None, min_points: int = 2) -> tuple[float, float, int]:
+    """(s, t, n) with ``s * x + t ~ y`` on ``mask``; ``robust`` = None (least squares, paper
+    Eq. 4), "huber" or "tukey". Raises :class:`FitError` unless s > 0 (a disparity fit with a
+    non-positive scale inverts near and far)."""
+    m = np.asarray(mask, bool) & np.isfinite(x) & np.isfinite(y)
+    n = int(np.count_nonzero(m))
+    if n < max(min_points, 2):
+        raise FitError(f"{n} anchors, need {max(min_points, 2)}")
+    try:
+        if robust:
+            s, t = robust_scale_shift(x, y, m, loss=robust)
+        else:
+            s, t = lsq_scale_shift(x, y, m)
+    except DegenerateFitError as e:
+        raise FitError(str(e)) from None
+    if not (np.isfinite(s) and np.isfinite(t) and s > 0):
+        raise FitError(f"fit gave scale {s:.4g} (must be > 0)")
+    return s, t, n

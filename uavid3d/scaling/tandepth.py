@@ -1,0 +1,184 @@
+"""``tandepth`` (paper Algorithm 1) and ``tandepth-robust``.
+
+TanDepth: GDEM tiles near the camera -> the shared occlusion-aware projector -> sparse metric
+ground map ``g~*`` (z-depth) -> adapted-CSF ground mask and range mask -> disparity ``1/g`` ->
+least squares against the relative disparity -> metric depth. With fewer than ``min_anchors``
+anchors (or no tiles, no AGL for the CSF, a degenerate fit) it says why in the result and uses
+its named fallback (``camera-height`` by default).
+
+The anchors are handled as a sparse list (pixel index, depth): a frame has a few hundred of
+them, so masks and the fit never touch the full image; only the final depth map does.
+
+tandepth-robust, beyond the paper: the same anchors, minus those on a depth edge of the
+prediction (an anchor whose ``edge_window`` of the aligned disparity varies by more than
+``edge_tol`` relative: a GDEM point that landed on a roof edge, a tree crown or the occluded
+side of a wall), fitted with Tukey's biweight (IRLS from ``uavid3d.align``), which down-weights
+the remaining outliers (buildings and trees in the DSM, CSF misses) instead of letting them
+pull the least squares. When the CSF leaves fewer than ``min_anchors`` anchors while the GDEM
+gives enough in range, the segmentation failed rather than the frame lacking ground, so it fits
+all in-range anchors robustly (reported as the fallback ``unmasked-anchors``) instead of falling
+back to camera-height.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..ground import GroundError
+from ..project import project_points
+from .base import (
+    Frame,
+    Method,
+    ScaleResult,
+    aligned_to_depth,
+    frame_agl,
+    frame_disparity,
+    load_calibration,
+    register_method,
+)
+from .camera_height import _Fallback
+from .common import FitError, as_csf_params, csf_mask, fit
+
+
+@dataclass
+class Anchors:
+    """Sparse metric ground map: flat pixel indices, GDEM z-depth and the prediction there, of
+    the projected GDEM points inside the depth range; ``ground``: in the CSF ground mask (all
+    True without CSF)."""
+
+    index: np.ndarray
+    depth: np.ndarray
+    rel: np.ndarray
+    ground: np.ndarray
+    info: dict
+
+    def subset(self, m) -> Anchors:
+        return Anchors(self.index[m], self.depth[m], self.rel[m], self.ground[m], self.info)
+
+
+@register_method
+@dataclass
+class TanDepth(_Fallback, Method):
+    """Parameters: ``calibration`` (CSF rough scaling), ``csf`` (CSFParams/dict), ``use_csf``,
+    ``min_anchors``, ``window``/``rel_threshold`` (occlusion test of the projector, paper
+    (5, 7) and 0.04), ``fallback`` (a method name or None)."""
+
+    name = "tandepth"
+    calibration: object = None
+    csf: object = None
+    use_csf: bool = True
+    min_anchors: int = 10
+    window: tuple = (5, 7)
+    rel_threshold: float = 0.04
+    fallback: str | None = "camera-height"
+
+    def __post_init__(self):
+        self.calibration = load_calibration(self.calibration)
+        self.csf = as_csf_params(self.csf)
+        self.window = tuple(self.window) if self.window is not None else None
+
+    def anchors(self, x, frame: Frame) -> Anchors:
+        """The GDEM anchors of the frame that pass the range and ground masks."""
+        if frame.tiles is None:
+            raise FitError("no GDEM tiles for the frame")
+        lo, hi = frame.depth_range
+        pts = frame.tiles.query_view(frame.camera, frame.cam_from_world, hi)
+        g = project_points(pts, frame.camera, frame.cam_from_world, window=self.window,
+                           rel_threshold=self.rel_threshold).ravel()  # fmt: skip
+        idx = np.flatnonzero(g)
+        z = g[idx]
+        xv = x.ravel()[idx]
+        keep = (z >= lo) & (z <= hi) & np.isfinite(xv)
+        info = {"n_tile_points": int(len(pts)), "n_projected": int(len(idx)),
+                "n_in_range": int(np.count_nonzero(keep))}  # fmt: skip
+        a = Anchors(idx[keep], z[keep].astype(np.float64), xv[keep].astype(np.float64),
+                    np.ones(int(keep.sum()), bool), info)  # fmt: skip
+        if self.use_csf:
+            agl = frame_agl(frame)
+            if not np.isfinite(agl):
+                raise FitError("no AGL for the CSF correction factor")
+            try:
+                gr = csf_mask(x, frame, agl, self.calibration, self.csf)
+            except GroundError as e:
+                if not getattr(self, "unmasked_fallback", False):
+                    raise FitError(f"ground segmentation failed: {e}") from None
+                a.ground[:] = False
+                info["csf_error"] = str(e)
+            else:
+                a.ground = gr.mask.ravel()[a.index]
+                info["csf_cf"] = gr.cf
+            info["n_ground"] = int(a.ground.sum())
+        return a
+
+    def _fit(self, a: Anchors, x, frame) -> tuple[float, float, int]:
+        a = a.subset(a.ground)
+        return fit(a.rel, 1.0 / a.depth, np.ones(len(a.rel), bool), min_points=self.min_anchors)
+
+    def recover(self, rel, frame: Frame) -> ScaleResult:
+        x = frame_disparity(rel, frame)
+        try:
+            a = self.anchors(x, frame)
+            s, t, n = self._fit(a, x, frame)
+        except FitError as e:
+            return self._fallback_result(rel, frame, str(e))
+        fb = a.info.pop("fallback", None)
+        return ScaleResult(aligned_to_depth(s * x + t, frame.depth_range[1]), s, t, n,
+                           method=self.name, fallback=fb, reason=a.info.pop("reason", ""),
+                           info=a.info)  # fmt: skip
+
+
+def _window_range(x: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+    """min and max of ``x`` over the k x k window around each flat pixel index (clipped at the
+    border; NaN ignored), gathered only at those pixels."""
+    H, W = x.shape
+    r, c = np.divmod(index, W)
+    h = k // 2
+    lo = np.full(len(index), np.inf)
+    hi = np.full(len(index), -np.inf)
+    for dr in range(-h, h + 1):
+        rr = np.clip(r + dr, 0, H - 1)
+        for dc in range(-h, h + 1):
+            v = x[rr, np.clip(c + dc, 0, W - 1)]
+            lo = np.fmin(lo, v)
+            hi = np.fmax(hi, v)
+    return lo, hi
+
+
+@register_method
+@dataclass
+class TanDepthRobust(TanDepth):
+    """TanDepth with edge-rejected anchors and a Tukey fit. ``edge_tol``: largest relative
+    variation of the aligned disparity in ``edge_window`` around an anchor; ``loss``: "tukey"
+    or "huber"."""
+
+    name = "tandepth-robust"
+    edge_tol: float = 0.08
+    edge_window: int = 5
+    loss: str = "tukey"
+    unmasked_fallback: bool = True
+
+    def _fit(self, a: Anchors, x, frame) -> tuple[float, float, int]:
+        if np.count_nonzero(a.ground) >= self.min_anchors or not self.unmasked_fallback:
+            a = a.subset(a.ground)
+        elif len(a.index) >= self.min_anchors:
+            # CSF kept (almost) nothing: a failed segmentation (e.g. a lake predicted too far
+            # became the "ground"), not a frame without ground. The GDEM anchors themselves
+            # are still right; the robust fit below copes with those on objects.
+            a.info["fallback"] = "unmasked-anchors"
+            a.info["reason"] = (f"{int(a.ground.sum())} CSF ground anchors, need "
+                                f"{self.min_anchors}: robust fit on all {len(a.index)} anchors")  # fmt: skip
+        y = 1.0 / a.depth
+        ones = np.ones(len(y), bool)
+        s, t, _ = fit(a.rel, y, ones, robust=self.loss, min_points=self.min_anchors)
+        # The aligned disparity s x + t is increasing in x (s > 0): its window range is
+        # s * (max x - min x).
+        xlo, xhi = _window_range(x, a.index, self.edge_window)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            edge = s * (xhi - xlo) > self.edge_tol * np.abs(s * a.rel + t)
+        a.info["n_edge_rejected"] = int(np.count_nonzero(edge))
+        keep = ~edge
+        if np.count_nonzero(keep) < self.min_anchors:
+            keep = ones
+        return fit(a.rel, y, keep, robust=self.loss, min_points=self.min_anchors)
