@@ -1,0 +1,52 @@
+# Template recipe for one scene of the real UAVid data (UAVid-3D-Scenes, paper section
+# "The UAVid-3D-Scenes Dataset"). Copy it, or let `uavid3d recipes propose` copy its settings:
+#
+#   uavid3d recipes propose UAVID_ROOT --template recipes/uavid/template.yaml --out recipes/uavid/scenes
+#
+# then check and build each proposed scene:
+#
+#   uavid3d recipes check recipes/uavid/scenes/*.yaml
+#   uavid3d build recipes/uavid/scenes/scene01.yaml --inputs UAVID_ROOT --workdir work
+#
+# Nothing below names real sequences: the grouping into scenes and the Germany/China split come
+# from `recipes propose` (visual overlap) or from you, never from a list invented here.
+format: 1
+scene: uavid-scene                 # replaced by the proposal (scene01, scene02, ...)
+inputs: .                          # pass --inputs UAVID_ROOT (the folder holding train/ valid/ test/)
+description: "UAVid scene (Germany): oblique 4K video, LiDAR georeferencing"
+location:
+  crs: "EPSG:25832"                # ETRS89 / UTM zone 32N, the German state LiDAR's CRS
+  global_shift: auto               # rounded LiDAR centre; or [E, N, 0]
+  vertical_datum: DHHN2016         # orthometric heights of the LiDAR
+sequences:                         # filled in by the proposal; one entry per sequence, e.g.
+  - {name: seqN, images: train/seqN/Images}
+  #  - {name: seqM, video: videos/seqM.mp4, sample_fps: 5, kind: dense}   # full videos (4K)
+frames:
+  size: [512, 1024]                # H x W of the published frames, as in the paper
+  source_fps: 30.0                 # UAVid videos; the labelled Images/ folders hold every 100th frame
+  sample_fps: 2.0                  # the paper: 2 fps (and 5 fps for some dense German frames)
+  kind: dense                      # German scenes: dense labels (dense stage); China: sparse
+# No `camera:` section: UAVid publishes no calibration, so SfM estimates a SIMPLE_RADIAL camera
+# and the sfm stage undistorts the frames (pycolmap) and rescales K to 512x1024.
+sfm:
+  preset: oblique                  # affine SIFT, sequential matching + local vocabulary tree
+  max_image_size: 2048             # SIFT on 4K frames downscaled to 2048 px
+  camera_mode: per_sequence        # zoom and focus may differ between flights
+georef:
+  preset: gcp-icp
+  # The paper picked point correspondences by hand; write them as an OpenDroneMap GCP file
+  # (CRS line, then geo_x geo_y geo_z im_x im_y image_name gcp_name; image names relative to
+  # the inputs folder, e.g. train/seqN/Images/000300.png).
+  gcp: {file: gcp/scene_gcp_list.txt, vertical_datum: DHHN2016}
+  # Or a flight log per sequence (GPS: WGS84 ellipsoidal; give the geoid undulation, ~47 m in
+  # NRW, as a negative height offset - no geoid grid is guessed):
+  # flightlog: {files: "flightlog/{sequence}.csv", crs: "EPSG:4326", vertical_datum: ellipsoidal, height_offset_m: -47.0}
+  lidar:
+    files: ["lidar/*.laz"]         # state open data tiles (several per scene; cropped on read)
+    crs: "EPSG:25832"              # checked against the tiles' CRS VLR
+    vertical_datum: DHHN2016
+    classes: [2, 6]                # ground and roofs: stable over the ~4 years to the video
+sparse: {min_track_length: 3, max_reproj_error: 1.5}
+masks: null                        # e.g. "masks/{sequence}" for horizon masks (0 = masked)
+depth_range: [30.0, 150.0]
+gdem: {files: ["gdem/*.tif"], vertical_datum: ellipsoidal}    # TanDEM-X 30 m EDEM tiles

@@ -1,0 +1,158 @@
+"""The stage runner: records, skipping, corrupt outputs, resume after SIGKILL at deterministic
+points, the work-folder lock, --until / --rerun-from, and the executors (process pool and a
+real Dask LocalCluster on loopback) giving the same MANIFEST as the local run."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import pytest
+from test_build_support import (TINY_RECIPE, manifest, run_cli, tiny_recipe,  # noqa: F401 (fixtures)
+                                tiny_reference, tiny_world)  # fmt: skip
+
+from uavid3d.build.executor import DaskExecutor, LocalExecutor, ProcessExecutor, make_executor
+from uavid3d.build.pipeline import KillHook, run_build, stage_names, workdir_lock
+from uavid3d.errors import InputError
+from uavid3d.store import read_scene, verify
+
+
+def differing(m1: dict, m2: dict) -> list[str]:
+    """Files whose checksums differ between two MANIFESTs (readable assertion messages)."""
+    a, b = m1["files"], m2["files"]
+    return [k for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+
+
+def _square(x):
+    return x * x
+
+
+def test_executors_same_results_in_input_order():
+    args = [(i,) for i in range(7)]
+    want = [i * i for i in range(7)]
+    done = []
+    assert LocalExecutor().run_all(_square, args, on_done=lambda i, r: done.append(i)) == want
+    assert sorted(done) == list(range(7))
+    with ProcessExecutor(2) as ex:
+        assert ex.run_all(_square, args) == want
+        assert ex.run(_square, 5) == 25
+    with pytest.raises(InputError, match="--scheduler"):
+        make_executor("ftp://x")
+
+
+def test_reference_build_is_published_and_verified(tiny_reference):  # noqa: F811
+    wd, man = tiny_reference
+    scene = read_scene(wd / "dataset" / "tiny-a", check=True)
+    # 96x192 px frames: the orbit and the forward pass may not link, and the largest model is
+    # the one kept (the others are reported).
+    assert len(scene.frames) >= 4
+    assert verify(wd / "dataset") == []
+    f0 = scene.frames[0].frame_id
+    assert {f"rgb/{f0}.png", f"depth/{f0}.png", "colmap/points3D.bin", "qa/report.json", "qa/histograms.png"} <= set(man["files"])
+    recs = {p.stem for p in (wd / "build" / "tiny-a" / "records").glob("*.json")}
+    assert recs == set(stage_names())
+    assert not (wd / "dataset" / ".partial" / "tiny-a").exists()
+    qa = json.loads((wd / "dataset" / "tiny-a" / "qa" / "report.json").read_text())
+    assert qa["frames"]["registered"] == len(scene.frames) and qa["frames"]["total"] == 8
+    assert set(qa["histograms"]) >= {"coverage", "agl_m", "median_m"}
+    assert len(qa["sfm"]["models"]) >= 1 and qa["sfm"]["models"][0]["kept"]
+
+
+def test_second_run_skips_everything(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+    wd = tmp_path / "w"
+    shutil.copytree(tiny_reference[0], wd)
+    res = run_build(tiny_recipe, wd)
+    assert {s["status"] for s in res.stages.values()} == {"cached"}
+    assert differing(manifest(wd), tiny_reference[1]) == []
+
+
+def test_corrupt_stage_output_is_detected_and_rebuilt(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+    wd = tmp_path / "w"
+    shutil.copytree(tiny_reference[0], wd)
+    pts = wd / "build" / "tiny-a" / "sfm" / "model" / "points3D.bin"
+    pts.write_bytes(pts.read_bytes()[:-7] + b"garbage")
+    depth = sorted((wd / "dataset" / "tiny-a" / "depth").glob("*.png"))[0]
+    depth.write_bytes(b"\x89PNG broken")
+    res = run_build(tiny_recipe, wd)
+    st = {k: v["status"] for k, v in res.stages.items()}
+    assert st["sfm"] == "built" and "outputs changed or corrupt (model/points3D.bin)" in res.stages["sfm"]["reason"]
+    assert st["frames"] == "cached" and st["publish"] == "built"
+    # The rebuilt SfM is byte-identical, so the stages after it stay valid.
+    assert st["georeg"] == "cached" and st["sparse"] == "cached"
+    assert differing(manifest(wd), tiny_reference[1]) == []
+
+
+def test_until_and_rerun_from(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+    wd = tmp_path / "w"
+    res = run_build(tiny_recipe, wd, until="sfm")
+    assert list(res.stages) == ["frames", "sfm"]
+    assert not (wd / "dataset" / "tiny-a").exists()
+    res = run_build(tiny_recipe, wd, rerun_from="sparse")
+    st = {k: v["status"] for k, v in res.stages.items()}
+    assert st == {"frames": "cached", "sfm": "cached", "georeg": "built", "sparse": "built", "publish": "built"}
+    res = run_build(tiny_recipe, wd, rerun_from="sparse")
+    assert res.stages["georeg"]["status"] == "cached" and res.stages["sparse"]["status"] == "built"
+    assert differing(manifest(wd), tiny_reference[1]) == []
+    with pytest.raises(InputError, match="--until: unknown stage 'mvs'"):
+        run_build(tiny_recipe, wd, until="mvs")
+
+
+def test_two_builders_are_refused(tiny_recipe, tmp_path):  # noqa: F811
+    wd = tmp_path / "w"
+    with workdir_lock(wd):
+        with pytest.raises(InputError, match=r"\.lock: the work folder is in use by another build \(pid \d+"):
+            run_build(tiny_recipe, wd)
+    with workdir_lock(wd):  # released again
+        pass
+
+
+def test_kill_hook_parses_points():
+    k = KillHook("sfm:3")
+    assert (k.stage, k.point) == ("sfm", "3")
+    k.tick("frames")  # other stages do not count
+    assert k.count == 0
+    assert KillHook("").stage == ""
+
+
+def test_killed_builds_resume_to_the_same_manifest(tiny_world, tiny_reference, tmp_path):  # noqa: F811
+    """SIGKILL at points inside and between stages, each time restarting the same build; the
+    final MANIFEST equals the uninterrupted build's, and nothing partial is ever published."""
+    wd = tmp_path / "w"
+    base = ["build", TINY_RECIPE, "--inputs", tiny_world, "--workdir", wd, "--scene", "tiny-a"]
+    for point in ("frames:3", "sfm:2", "georeg:commit", "sparse:record", "publish:4", "publish:commit"):
+        r = run_cli(*base, env_extra={"UAVID3D_KILL_AT": point})
+        assert r.returncode == -9, (point, r.stderr[-2000:])
+        assert f"killing the build at {point}" in r.stderr
+        scene = wd / "dataset" / "tiny-a"
+        assert not scene.exists() or (scene / "MANIFEST.json").exists()
+    r = run_cli(*base)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "frames     cached" in r.stdout and "sfm        cached" in r.stdout
+    assert differing(manifest(wd), tiny_reference[1]) == []
+    assert verify(wd / "dataset") == []
+
+
+@pytest.mark.slow
+def test_dask_local_cluster_gives_the_same_manifest(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+    from distributed import Client, LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", host="127.0.0.1",
+                      dashboard_address=None) as cluster, Client(cluster) as client:  # fmt: skip
+        ex = DaskExecutor(client)
+        assert ex.address.startswith("tcp://127.0.0.1:")
+        res = run_build(tiny_recipe, tmp_path / "w", executor=ex)
+        assert all(s["status"] == "built" for s in res.stages.values())
+    assert differing(manifest(tmp_path / "w"), tiny_reference[1]) == []
+
+
+@pytest.mark.slow
+def test_dask_scheduler_address_and_process_pool(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
+                      dashboard_address=None) as cluster:  # fmt: skip
+        addr = cluster.scheduler_address.replace("tcp://", "dask://")
+        run_build(tiny_recipe, tmp_path / "dask", scheduler=addr)
+    assert differing(manifest(tmp_path / "dask"), tiny_reference[1]) == []
+    run_build(tiny_recipe, tmp_path / "proc", scheduler="processes", workers=2)
+    assert differing(manifest(tmp_path / "proc"), tiny_reference[1]) == []

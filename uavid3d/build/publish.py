@@ -1,0 +1,187 @@
+"""Stage ``publish``: the scene in the canonical layout of :mod:`uavid3d.store`, plus the
+COLMAP model and a QA report.
+
+Written into a staging folder that the pipeline moves into ``WORKDIR/dataset/<scene>`` only
+when everything (MANIFEST last) is in place, so a published scene is never partial:
+
+* ``rgb/``, ``depth/`` (uint16 PNG, metres x ``depth_scale``), ``frames.csv``, ``scene.json``;
+* ``colmap/{cameras,images,points3D}.bin``: the georeferenced model (world frame);
+* ``qa/report.json``: registered frames, reprojection error, georeferencing residuals (ICP
+  levels, SfM->LiDAR distances, GCPs), per-frame coverage, AGL and min/median/max depth, and
+  histograms of those (the paper's Fig. 3b); ``qa/histograms.png`` plots them.
+
+Everything here is a function of the stage inputs only (no times, no absolute paths), so two
+builds of the same inputs publish byte-identical scenes, whichever executor ran them. Frames
+whose depth label comes from a later ``dense`` stage (issue 6) are taken from
+``dense_dir/depth/<frame_id>.npy`` when given; all others carry the sparse label.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from .. import PROTOCOL_VERSION, __version__
+from ..store import SceneMeta, SceneWriter, atomic_write_bytes, encode_depth_png
+
+__all__ = ["confs", "main", "publish_frame_task", "histograms"]
+
+confs = {"default": {"depth_format": "png16", "depth_scale": 64.0}}
+HIST_BINS = {
+    "coverage": np.linspace(0, 1, 21),
+    "agl_m": np.arange(0, 205, 5.0),
+    "min_m": np.arange(0, 310, 10.0),
+    "median_m": np.arange(0, 310, 10.0),
+    "max99_m": np.arange(0, 510, 10.0),
+}
+
+
+def publish_frame_task(rgb_src: str, depth_src: str, scene_dir: str, frame_id: str, depth_format: str,
+                       depth_scale: float) -> str:  # fmt: skip
+    """Copy one frame's RGB (already an 8-bit PNG) and encode its depth into the scene."""
+    d = Path(scene_dir)
+    with open(rgb_src, "rb") as f:
+        atomic_write_bytes(d / "rgb" / f"{frame_id}.png", f.read())
+    depth = np.load(depth_src, allow_pickle=False)
+    if depth_format == "npy":
+        shutil.copyfile(depth_src, d / "depth" / f".{frame_id}.tmp")
+        (d / "depth" / f".{frame_id}.tmp").replace(d / "depth" / f"{frame_id}.npy")
+    else:
+        atomic_write_bytes(d / "depth" / f"{frame_id}.png", encode_depth_png(depth, depth_scale))
+    return frame_id
+
+
+def histograms(rows: list[dict]) -> dict:
+    """Counts per bin of the Fig. 3b quantities over the frames (None values left out)."""
+    out = {}
+    for key, bins in HIST_BINS.items():
+        v = np.array([r[key] for r in rows if r.get(key) is not None], dtype=np.float64)
+        counts, _ = np.histogram(np.clip(v, bins[0], bins[-1]), bins=bins)
+        out[key] = {"bins": [float(b) for b in bins], "counts": [int(c) for c in counts], "n": int(v.size)}
+    return out
+
+
+def _plot(hist: dict, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    labels = {"coverage": "coverage (fraction of pixels)", "agl_m": "AGL (m)", "min_m": "min depth (m)",
+              "median_m": "median depth (m)", "max99_m": "max depth, top 1 % dropped (m)"}  # fmt: skip
+    fig, axes = plt.subplots(1, len(hist), figsize=(4 * len(hist), 3.2), dpi=80)
+    for ax, (k, h) in zip(axes, hist.items()):
+        b = np.array(h["bins"])
+        ax.bar(b[:-1], h["counts"], width=np.diff(b), align="edge", color="#3b75af", edgecolor="white")
+        ax.set_xlabel(labels[k])
+        ax.set_ylabel("frames")
+    fig.suptitle(title)
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    # No metadata: the PNG bytes then depend on the plot only.
+    fig.savefig(buf, format="png", metadata={"Software": None})
+    plt.close(fig)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, sparse_dir: Path,
+         out: Path, overwrite: bool = False, *, dense_dir: Path | None = None, executor=None,
+         checkpoint=None) -> Path:  # fmt: skip
+    """Write the scene into ``out`` (the scene folder itself); returns ``out/MANIFEST.json``."""
+    import pycolmap
+
+    from ..camera import from_pycolmap, pose_from_pycolmap
+    from ..store import FrameRecord
+    from .executor import LocalExecutor
+    from .frames import read_frames_json
+    from .sparse import read_sparse_json
+
+    conf = {**confs["default"], **(conf or {})}
+    out = Path(out)
+    if (out / "MANIFEST.json").exists() and not overwrite:
+        return out / "MANIFEST.json"
+    executor = executor or LocalExecutor()
+    frames_info = read_frames_json(frames_dir)
+    sfm = json.loads((Path(sfm_dir) / "sfm.json").read_text())
+    geo = json.loads((Path(georeg_dir) / "georeg.json").read_text())
+    sparse = read_sparse_json(sparse_dir)
+    rec = pycolmap.Reconstruction(str(Path(georeg_dir) / "model"))
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    H, W = frames_info["size"]
+    img_root = Path(sfm_dir if sfm["image_dir"] == "sfm" else frames_dir) / "images"
+
+    def rel(p):  # inputs as the recipe names them: no absolute paths in published files
+        return str(p)
+
+    g = recipe.georef
+    sources = {
+        "sequences": {s.name: rel(s.images or s.video) for s in recipe.sequences},
+        "lidar": None if g.lidar is None else {"files": g.lidar.files, "vertical_datum": g.lidar.vertical_datum or recipe.location.vertical_datum, "classes": g.lidar.classes},
+        "gcp": None if g.gcp is None else {"file": g.gcp.file},
+        "flightlog": None if g.flightlog is None else {"files": g.flightlog.files, "crs": g.flightlog.crs},
+        "gdem": None if recipe.gdem is None else {"files": recipe.gdem.files, "vertical_datum": recipe.gdem.vertical_datum},
+        "recipe": recipe.path.name if recipe.path else None,
+        "builder": f"uavid3d {__version__}",
+    }  # fmt: skip
+    meta = SceneMeta(
+        scene_id=recipe.scene, crs=recipe.location.crs, global_shift=tuple(geo["global_shift"]),
+        vertical_datum=recipe.location.vertical_datum, depth_range=tuple(recipe.depth_range),
+        image_size=(H, W), depth_format=conf["depth_format"], depth_scale=float(conf["depth_scale"]),
+        sources=sources,
+        extra={"protocol_version": PROTOCOL_VERSION, "sim3": geo.get("sim3"), "labels": "sfm-sparse"},
+    )  # fmt: skip
+    staging_root = out.parent
+    writer = SceneWriter(staging_root, meta)
+    if writer.dir != out:
+        raise ValueError(f"publish: output folder must be named after the scene ({recipe.scene})")
+    tasks, records, rows, missing = [], [], [], []
+    n_dense_req = 0
+    for f in frames_info["frames"]:
+        iname = str(Path(f["image"]).relative_to("images"))
+        im = by_name.get(iname)
+        if im is None:
+            missing.append(f["frame_id"])
+            continue
+        n_dense_req += f["kind"] == "dense"
+        dpath = None
+        kind = "sparse"
+        if dense_dir is not None and f["kind"] == "dense" and (Path(dense_dir) / "depth" / f"{f['frame_id']}.npy").exists():
+            dpath, kind = Path(dense_dir) / "depth" / f"{f['frame_id']}.npy", "dense"
+        dpath = dpath or Path(sparse_dir) / "depth" / f"{f['frame_id']}.npy"
+        agl = (geo.get("agl_m") or {}).get(iname)
+        records.append(FrameRecord(f["frame_id"], f["sequence"], f["index"], kind,
+                                   from_pycolmap(rec.cameras[im.camera_id]), pose_from_pycolmap(im.cam_from_world()),
+                                   float("nan") if agl is None else float(agl)))  # fmt: skip
+        tasks.append((str(img_root / iname), str(dpath), str(out), f["frame_id"], conf["depth_format"], float(conf["depth_scale"])))
+        st = sparse["frames"].get(f["frame_id"], {})
+        rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl,
+                     **{k: st.get(k) for k in ("pixels", "coverage", "min_m", "median_m", "max_m", "max99_m")}})  # fmt: skip
+    done = (lambda i, r: checkpoint()) if checkpoint else None
+    (out / "rgb").mkdir(parents=True, exist_ok=True)
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    executor.run_all(publish_frame_task, tasks, desc="publish", on_done=done)
+    for r in records:
+        writer.add_frame(r, None, None)
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        writer.add_file(f"colmap/{name}", (Path(georeg_dir) / "model" / name).read_bytes())
+    hist = histograms(rows)
+    n = len(frames_info["frames"])
+    report = {
+        "scene": recipe.scene,
+        "frames": {"total": n, "registered": n - len(missing), "registered_fraction": (n - len(missing)) / max(1, n),
+                   "unregistered": missing, "dense_requested": n_dense_req,
+                   "dense_labelled": sum(r["kind"] == "dense" for r in rows)},
+        "sfm": {"kept": sfm["kept"], "models": sfm["models"], "preset": sfm["conf"]},
+        "georef": {k: geo.get(k) for k in ("init", "icp", "residuals", "sor", "sim3")},
+        "sparse": {"points": sparse["points"], "filters": sparse["conf"]},
+        "per_frame": rows,
+        "histograms": hist,
+    }  # fmt: skip
+    writer.add_file("qa/report.json", (json.dumps(report, indent=2, sort_keys=True) + "\n").encode())
+    _plot(hist, out / "qa" / "histograms.png", f"{recipe.scene}: {len(rows)} frames")
+    return writer.close()

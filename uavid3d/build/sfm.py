@@ -1,0 +1,385 @@
+"""Stage ``sfm``: COLMAP structure from motion with pycolmap.
+
+Steps (each one a per-scene task on the executor; a resumed build skips finished steps):
+
+1. **import + extract**: images go into the database in name order first, so image ids do not
+   depend on which extraction thread finishes first (that order is what made two runs differ);
+   SIFT with ``num_threads`` / ``max_image_size`` / ``max_num_features``.
+2. **match**: sequential pairs *within* each sequence (``overlap``, plus COLMAP's quadratic
+   overlap), written as a pair list and matched with ``match_image_pairs``. Loop closure and the
+   links between the sequences of a scene come from retrieval with a **vocabulary tree built
+   here** from the scene's own descriptors (``pycolmap.VisualIndex``) and
+   ``match_vocabtree``. pycolmap's own loop detection without a local tree tries to download
+   one and aborts the process offline, so the code never asks for it: without
+   ``loop_closure`` there is no retrieval at all.
+3. **map**: incremental (``incremental_mapping``) or global (``global_mapping``, GLOMAP) as the
+   preset says; seeded; the largest model is kept, the others are reported in ``sfm.json``.
+4. **undistort** (self-calibrated cameras only): ``undistort_images``, then resize to the
+   output size with K and the keypoints scaled, so the model is PINHOLE at ``frames.size``.
+
+Outputs: ``model/`` (COLMAP binary, local SfM frame, PINHOLE at the output size),
+``database.db``, ``images/`` (only when undistorted here; otherwise the frames stage's images
+are the model's), ``sfm.json``. COLMAP's log goes to the build's ``logs/`` folder.
+
+Determinism: SIFT and matching are deterministic per image/pair; RANSAC and the mapper are
+seeded and the mapper runs on ``mapper_threads`` (1 by default: Ceres with several threads
+was not bitwise repeatable in our runs).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+
+from ..store import atomic_write_bytes, atomic_write_json
+from .common import BuildError, colmap_reconstruction_stats, native_log
+
+__all__ = ["PRESETS", "confs", "main", "sequential_pairs", "build_vocab_tree"]
+
+_BASE = {
+    "mapper": "incremental",
+    "overlap": 10,
+    "quadratic_overlap": True,
+    "loop_closure": False,
+    "retrieval_images": 20,
+    "num_threads": 2,  # extraction and matching
+    "mapper_threads": 1,
+    "max_image_size": 1600,
+    "max_num_features": 8192,
+    "first_octave": -1,
+    # Affine-adapted SIFT: what links views of one place seen from other headings (an orbit vs a
+    # forward pass: 4-10x the verified matches between sequences in our tests), at ~1.5x the cost.
+    "estimate_affine_shape": False,
+    "camera_model": "SIMPLE_RADIAL",  # for self-calibration
+    "camera_mode": "single",
+    "min_num_inliers": 15,
+    "ransac_max_error": 4.0,
+    "seed": 0,
+    "vocab_words": 4096,
+}
+PRESETS = {
+    "sequential-incremental": {**_BASE},
+    "sequential-incremental-loops": {**_BASE, "loop_closure": True},
+    # UAV scenes made of several oblique sequences (the default of the recipes).
+    "oblique": {**_BASE, "loop_closure": True, "estimate_affine_shape": True},
+    "oblique-global": {**_BASE, "loop_closure": True, "estimate_affine_shape": True, "mapper": "global"},
+    "sequential-global": {**_BASE, "mapper": "global", "loop_closure": True},
+    # Fewer, coarser features: tiny images and tests.
+    "fast": {**_BASE, "first_octave": 0, "max_num_features": 4096, "overlap": 6, "loop_closure": True,
+             "estimate_affine_shape": True},
+}
+confs = PRESETS
+
+
+def resolve_conf(preset: str, overrides: dict | None = None) -> dict:
+    conf = dict(PRESETS[preset])
+    for k, v in (overrides or {}).items():
+        if v is not None and k != "preset":
+            conf[k] = v
+    return conf
+
+
+def sequential_pairs(names_by_seq: dict[str, list[str]], overlap: int, quadratic: bool) -> list[tuple[str, str]]:
+    """Pairs of each image with its ``overlap`` successors in its sequence (and the 2^k-th
+    successors when ``quadratic``), never across sequences."""
+    pairs = []
+    for names in names_by_seq.values():
+        n = len(names)
+        for i in range(n):
+            ks = set(range(1, overlap + 1))
+            if quadratic:
+                ks |= {2**k for k in range(overlap) if 2**k < n}
+            for k in sorted(ks):
+                if i + k < n:
+                    pairs.append((names[i], names[i + k]))
+    return pairs
+
+
+def build_vocab_tree(database: Path, out: Path, *, words: int, seed: int, threads: int) -> Path:
+    """A vocabulary tree from the database's own descriptors (a deterministic subsample), so
+    retrieval never needs a downloaded one. faiss k-means wants ~40 training points per word;
+    more only costs time (200k descriptors x 100 iterations took 7 minutes here)."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(database))
+    try:
+        images = sorted(db.read_all_images(), key=lambda im: im.image_id)
+        descs = [np.asarray(db.read_descriptors(im.image_id).data) for im in images]
+    finally:
+        db.close()
+    allf = np.concatenate([d for d in descs if len(d)]).astype(np.float32)
+    # k-means cost grows with words^2 (training set ~ words): ~8 words per image is plenty for
+    # a scene's own retrieval, and the cap keeps a 1000-image scene at about a minute.
+    words = int(np.clip(8 * len(images), 64, min(words, max(64, len(allf) // 40))))
+    rng = np.random.default_rng(seed)
+    n_train = 40 * words
+    if len(allf) > n_train:
+        allf = allf[np.sort(rng.choice(len(allf), n_train, replace=False))]
+    pycolmap.set_random_seed(seed)  # the tree's k-means and embedding draw from COLMAP's PRNG
+    index = pycolmap.VisualIndex.create(128, 64)
+    bo = pycolmap.VisualIndex.BuildOptions()
+    bo.num_visual_words = words
+    bo.num_iterations = 25
+    bo.num_rounds = 1
+    bo.num_threads = threads
+    index.build(bo, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, allf))
+    index.write(str(out))
+    return out
+
+
+# -- tasks -----------------------------------------------------------------------------------
+def _extract_task(db_path: str, image_dir: str, groups: list[dict], conf: dict, log: str) -> int:
+    import pycolmap
+
+    with native_log(log):
+        if not Path(db_path).exists():
+            pycolmap.Database.open(db_path).close()
+        db = pycolmap.Database.open(db_path)
+        have = {im.name for im in db.read_all_images()}
+        db.close()
+        eo = pycolmap.FeatureExtractionOptions()
+        eo.num_threads = int(conf["num_threads"])
+        eo.max_image_size = int(conf["max_image_size"])
+        eo.sift.max_num_features = int(conf["max_num_features"])
+        eo.sift.first_octave = int(conf["first_octave"])
+        eo.sift.estimate_affine_shape = bool(conf["estimate_affine_shape"])
+        for g in groups:
+            ro = pycolmap.ImageReaderOptions()
+            ro.camera_model = g["model"]
+            if g["params"] is not None:
+                ro.camera_params = ",".join(repr(float(p)) for p in g["params"])
+            todo = [n for n in g["names"] if n not in have]
+            if todo:  # import first: ids in name order, whatever the thread timing
+                pycolmap.import_images(db_path, image_dir, camera_mode=pycolmap.CameraMode.SINGLE,
+                                       image_names=todo, options=ro)  # fmt: skip
+            pycolmap.extract_features(db_path, image_dir, image_names=g["names"],
+                                      camera_mode=pycolmap.CameraMode.SINGLE, reader_options=ro,
+                                      extraction_options=eo, device=pycolmap.Device.cpu)  # fmt: skip
+    db = pycolmap.Database.open(db_path)
+    n = db.num_images()
+    missing = [im.name for im in db.read_all_images() if db.num_keypoints_for_image(im.image_id) == 0]
+    db.close()
+    if missing:
+        raise BuildError(f"{db_path}: no features for {len(missing)} images, e.g. {missing[0]} (see {log})")
+    return n
+
+
+def _verification(conf):
+    import pycolmap
+
+    vo = pycolmap.TwoViewGeometryOptions()
+    vo.min_num_inliers = int(conf["min_num_inliers"])
+    vo.ransac.max_error = float(conf["ransac_max_error"])
+    vo.ransac.random_seed = int(conf["seed"])
+    mo = pycolmap.FeatureMatchingOptions()
+    mo.num_threads = int(conf["num_threads"])
+    return mo, vo
+
+
+def _match_task(db_path: str, pairs_path: str, vocab_path: str | None, conf: dict, log: str) -> int:
+    import pycolmap
+
+    mo, vo = _verification(conf)
+    with native_log(log):
+        pycolmap.set_random_seed(int(conf["seed"]))
+        po = pycolmap.ImportedPairingOptions()
+        po.match_list_path = pairs_path
+        pycolmap.match_image_pairs(db_path, matching_options=mo, pairing_options=po,
+                                   verification_options=vo, device=pycolmap.Device.cpu)  # fmt: skip
+        if vocab_path is not None:
+            if not Path(vocab_path).is_file():  # never let COLMAP fall back to a download
+                raise BuildError(f"{vocab_path}: local vocabulary tree missing")
+            vp = pycolmap.VocabTreePairingOptions()
+            vp.vocab_tree_path = vocab_path
+            vp.num_images = int(conf["retrieval_images"])
+            vp.num_threads = int(conf["num_threads"])
+            pycolmap.match_vocabtree(db_path, matching_options=mo, pairing_options=vp,
+                                     verification_options=vo, device=pycolmap.Device.cpu)  # fmt: skip
+    db = pycolmap.Database.open(db_path)
+    n = db.num_verified_image_pairs()
+    db.close()
+    return int(n)
+
+
+def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_intrinsics: bool, log: str) -> dict:
+    import pycolmap
+
+    shutil.rmtree(models_dir, ignore_errors=True)
+    Path(models_dir).mkdir(parents=True)
+    with native_log(log):
+        pycolmap.set_random_seed(int(conf["seed"]))
+        if conf["mapper"] == "global":
+            opts = pycolmap.GlobalPipelineOptions()
+            opts.num_threads = int(conf["mapper_threads"])
+            opts.random_seed = int(conf["seed"])
+            opts.min_num_matches = int(conf["min_num_inliers"])
+            opts.mapper.global_positioning.use_gpu = False
+            opts.mapper.bundle_adjustment.ceres.use_gpu = False
+            if not refine_intrinsics:
+                opts.mapper.bundle_adjustment.refine_focal_length = False
+                opts.mapper.bundle_adjustment.refine_extra_params = False
+            recs = pycolmap.global_mapping(db_path, image_dir, models_dir, options=opts)
+        else:
+            opts = pycolmap.IncrementalPipelineOptions()
+            opts.num_threads = int(conf["mapper_threads"])
+            opts.random_seed = int(conf["seed"])
+            opts.min_num_matches = int(conf["min_num_inliers"])
+            opts.extract_colors = True
+            if not refine_intrinsics:
+                opts.ba_refine_focal_length = False
+                opts.ba_refine_extra_params = False
+                opts.ba_refine_principal_point = False
+            recs = pycolmap.incremental_mapping(db_path, image_dir, models_dir, options=opts)
+    if not recs:
+        raise BuildError(f"COLMAP reconstructed no model from the matches (see {log})")
+    # Largest model first; ties by id, so the choice is deterministic.
+    order = sorted(recs, key=lambda k: (-recs[k].num_reg_images(), k))
+    best = order[0]
+    keep = Path(models_dir).parent / "model"
+    shutil.rmtree(keep, ignore_errors=True)
+    keep.mkdir()
+    recs[best].write_binary(str(keep))
+    report = [{"id": int(k), **colmap_reconstruction_stats(recs[k]), "kept": k == best} for k in order]
+    shutil.rmtree(models_dir)
+    return {"models": report}
+
+
+def _undistort_task(model_dir: str, image_dir: str, out_dir: str, out_hw, log: str) -> dict:
+    """Undistort the kept model and its images with COLMAP, then resize to the output size
+    (K and keypoints scaled by the same factors)."""
+    import cv2
+    import pycolmap
+
+    from .frames import _write_png
+
+    tmp = Path(out_dir) / "_undistorted"
+    shutil.rmtree(tmp, ignore_errors=True)
+    with native_log(log):
+        pycolmap.undistort_images(str(tmp), model_dir, image_dir, output_type="COLMAP", num_threads=1)
+    rec = pycolmap.Reconstruction(str(tmp / "sparse"))
+    H, W = out_hw
+    distorted = {}
+    src = pycolmap.Reconstruction(model_dir)
+    for cid, cam in src.cameras.items():
+        distorted[int(cid)] = {"model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
+                               "params": [float(p) for p in cam.params]}  # fmt: skip
+    scale = {}
+    for cid, cam in rec.cameras.items():
+        scale[cid] = (W / cam.width, H / cam.height)
+        cam.rescale(W, H)  # pycolmap scales focal lengths and principal point
+    for iid, im in rec.images.items():
+        sx, sy = scale[im.camera_id]
+        for p in im.points2D:
+            p.xy = np.array([p.xy[0] * sx, p.xy[1] * sy])
+        img = cv2.imread(str(tmp / "images" / im.name), cv2.IMREAD_COLOR)
+        img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
+        _write_png(Path(out_dir) / "images" / im.name, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), 3)
+    shutil.rmtree(Path(model_dir))
+    Path(model_dir).mkdir()
+    rec.write_binary(model_dir)
+    shutil.rmtree(tmp)
+    return {"distorted_cameras": distorted}
+
+
+# -- the stage -------------------------------------------------------------------------------
+def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, executor=None,
+         checkpoint=None, log_dir: Path | None = None) -> Path:  # fmt: skip
+    """Reconstruct the frames of ``frames_dir`` (a ``frames`` stage output) into ``out``;
+    returns ``out/model``. Finished steps are skipped unless ``overwrite``."""
+    from .executor import LocalExecutor
+    from .frames import read_frames_json
+
+    executor = executor or LocalExecutor()
+    out, frames_dir = Path(out), Path(frames_dir)
+    if overwrite:
+        for p in list(out.iterdir()) if out.exists() else []:
+            shutil.rmtree(p) if p.is_dir() else p.unlink()
+    out.mkdir(parents=True, exist_ok=True)
+    if (out / "sfm.json").exists():
+        return out / "model"
+    log = str(Path(log_dir or out) / "colmap.log")
+    step = lambda name: (out / f".done-{name}").exists()  # noqa: E731
+    mark = lambda name: atomic_write_bytes(out / f".done-{name}", b"")  # noqa: E731
+    tick = checkpoint or (lambda: None)
+    info = read_frames_json(frames_dir)
+    image_dir = str(frames_dir / "images")
+    names_by_seq: dict[str, list[str]] = {}
+    for f in info["frames"]:
+        names_by_seq.setdefault(f["sequence"], []).append(str(Path(f["image"]).relative_to("images")))
+    seqs = info["sequences"]
+    calibrated = all(s["calibrated"] for s in seqs.values())
+    if any(s["calibrated"] for s in seqs.values()) and not calibrated:
+        raise ValueError("mixing calibrated and self-calibrated sequences in one scene is not supported")
+    # Camera groups: one camera per distinct intrinsics (calibrated) or per scene/sequence.
+    groups: list[dict] = []
+    for name, names in names_by_seq.items():
+        s = seqs[name]
+        if calibrated:
+            key = ("PINHOLE", tuple(s["camera"]["params"]))
+        else:
+            key = (conf["camera_model"], name if conf["camera_mode"] == "per_sequence" else None)
+        g = next((g for g in groups if g["key"] == key), None)
+        if g is None:
+            g = {"key": key, "model": key[0], "params": list(key[1]) if calibrated else None, "names": []}
+            groups.append(g)
+        g["names"] += names
+    for g in groups:
+        g.pop("key")
+    db = str(out / "database.db")
+    if not step("extract"):
+        executor.run(_extract_task, db, image_dir, groups, conf, log)
+        mark("extract")
+    tick()
+    if not step("match"):
+        pairs = sequential_pairs(names_by_seq, int(conf["overlap"]), bool(conf["quadratic_overlap"]))
+        atomic_write_bytes(out / "pairs.txt", "".join(f"{a} {b}\n" for a, b in pairs).encode())
+        vocab = None
+        if conf["loop_closure"]:
+            vocab = out / "vocab_tree.bin"
+            with native_log(log):
+                build_vocab_tree(Path(db), vocab, words=int(conf["vocab_words"]), seed=int(conf["seed"]),
+                                 threads=int(conf["num_threads"]))  # fmt: skip
+            vocab = str(vocab)
+        executor.run(_match_task, db, str(out / "pairs.txt"), vocab, conf, log)
+        mark("match")
+    tick()
+    if not step("map"):
+        refine = not calibrated
+        report = executor.run(_map_task, db, image_dir, str(out / "_models"), conf, refine, log)
+        atomic_write_json(out / "models.json", report)
+        mark("map")
+    tick()
+    report = json.loads((out / "models.json").read_text())
+    distorted = None
+    if not calibrated:
+        if not step("undistort"):
+            H, W = info["size"]
+            res = executor.run(_undistort_task, str(out / "model"), image_dir, str(out), (H, W), log)
+            atomic_write_json(out / "distorted_cameras.json", res)
+            mark("undistort")
+        distorted = json.loads((out / "distorted_cameras.json").read_text())["distorted_cameras"]
+        tick()
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    registered = {rec.images[i].name for i in rec.reg_image_ids()}
+    all_names = [n for ns in names_by_seq.values() for n in ns]
+    summary = {
+        "conf": conf,
+        "images": len(all_names),
+        "registered": len(registered),
+        "registered_fraction": len(registered) / max(1, len(all_names)),
+        "unregistered": sorted(set(all_names) - registered),
+        "models": report["models"],
+        "kept": colmap_reconstruction_stats(rec),
+        "image_dir": "sfm" if not calibrated else "frames",
+        "distorted_cameras": distorted,
+        "image_camera": {rec.images[i].name: int(rec.images[i].camera_id) for i in sorted(rec.images)},
+    }
+    for p in out.glob(".done-*"):
+        p.unlink()
+    atomic_write_json(out / "sfm.json", summary)
+    return out / "model"
