@@ -1,0 +1,407 @@
+"""Dense stage: multi-view stereo (CUDA PatchMatch or the CPU plane sweep), fusion, cleaned
+cloud, dense depth labels per frame and the LiDAR roof check (paper: dense labels C).
+
+Entry point (hloc style)::
+
+    from uavid3d.mvs.stage import main, CONFS
+    record = main(CONFS["auto"], workspace, out, frames=[...], lidar=[...], lidar_shift=shift)
+
+Inputs:
+    conf: a preset from :data:`CONFS` (``"auto"``, ``"cpu-planesweep"``,
+        ``"cpu-planesweep-fast"``, ``"cuda-patchmatch"``) or its name, or a dict with
+        ``backend`` and any keys to override in that back-end's preset (merged deeply).
+        ``backend: auto`` runs PatchMatch where ``pycolmap.has_cuda``, else the CPU sweep.
+    workspace: an undistorted COLMAP workspace (``images/``, ``sparse/`` with cameras, posed
+        images and sparse points, as ``pycolmap.undistort_images`` writes it), in the scene's
+        metric world frame (after georeferencing). It is only read.
+    out: output folder (created).
+    frames: image names (as in the workspace) that get dense depth; default all. Every posed
+        image of the workspace may serve as a source view of the CPU sweep.
+    overwrite: recompute even when ``out/dense.json`` records the same inputs and conf.
+    lidar, lidar_shift, lidar_classes: LAS/LAZ files for the roof check, the global shift to
+        subtract from their coordinates (the world frame's shift), classes (default (6,)).
+    masks: folder of horizon masks, ``<name>.png`` or ``<stem>.png`` per frame, 0 = no depth
+        there (sky, horizon); used by the sweep, the fusion and the labels.
+
+Outputs (under ``out``):
+    ``mvs/``            the MVS workspace: images (link), sparse model with the principal
+                        point shifted for COLMAP's MVS pixel convention (see
+                        :mod:`.colmap_io`), ``stereo/{patch-match,fusion}.cfg``,
+                        ``stereo/depth_maps|normal_maps/<name>.{photometric,geometric}.bin``
+                        (COLMAP format; PatchMatch output on the CUDA back-end).
+    ``fusion/``         the workspace fusion reads: the model with cameras and images
+                        ``fusion_upsample`` times larger and the geometric maps resampled
+                        onto that grid (see :func:`.dense.prepare_fusion_maps`).
+    ``dense_cloud.ply`` the cleaned cloud that the labels are projected from (float32 points
+                        and normals, world frame).
+    ``fused.ply``       pycolmap ``stereo_fusion`` output, and ``fusion/`` keeps its maps,
+                        only with ``conf["keep_intermediate"]`` (they are ~35 MB a frame).
+    ``depth/<name without extension>.npy``  float32 z-depth (H, W) per frame, 0 = no label.
+    ``qa.json``         back-end, timings, per-frame valid fractions and label coverage, LiDAR
+                        roof distances (mean, median, 80th percentile).
+    ``dense.json``      the stage record, written last: conf, back-end, frames, checksums of
+                        the outputs, versions. ``main`` returns its path.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import io
+import json
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..store import atomic_write_bytes, atomic_write_json, sha256_file
+from . import colmap_io, views
+from .dense import FUSION_PRESETS, clean_cloud, fuse, prepare_fusion_maps, render_labels
+
+__all__ = ["CONFS", "main", "resolve_conf", "cuda_available", "depth_relpath"]
+
+log = logging.getLogger(__name__)
+
+_COMMON = {
+    "views": {"num_sources": 4, "num_consistency": 4, "min_angle_deg": 1.0,
+              "opt_angle_deg": 4.0, "max_angle_deg": 25.0},
+    "depth_range": {"lo_pct": 1.0, "hi_pct": 99.0, "margin": [0.75, 1.3], "clip": None},
+    "fusion_upsample": 2,
+    "fusion": dict(FUSION_PRESETS["dense-labels"]),
+    "clean": {"nb_neighbors": 20, "std_ratio": 2.0, "voxel": 0.1},
+    "labels": {"window": [5, 7], "rel_threshold": 0.04, "size": None, "max_depth": None},
+    "lidar": {"classes": [6], "k": 8},
+    "num_threads": 2,
+    "keep_intermediate": False,
+}
+
+CONFS: dict[str, dict] = {
+    "cpu-planesweep": {
+        **copy.deepcopy(_COMMON),
+        "backend": "cpu-planesweep",
+        "sweep": {"sweep_scale": 0.5, "window_coarse": 5, "window_fine": 7, "max_step_px": 1.0,
+                  "min_planes": 24, "max_planes": 160, "best_k": 2, "refine": True,
+                  "refine_steps": 3, "refine_step": 0.5, "min_zncc": 0.5, "min_std": 0.002,
+                  "max_rel_err_px": 0.2},
+        "consistency": {"max_reproj_px": 1.0, "max_rel_depth": 0.01, "min_consistent": 1,
+                        "average": True},
+        "normals": {"step": 2, "smooth": 5},
+    },
+    # COLMAP's dense pipeline with its geometric-consistency settings (the CLI defaults of
+    # patch_match_stereo with geom_consistency=1 and filtering), then the same fusion and
+    # label steps as the CPU back-end so that the two compare like for like.
+    "cuda-patchmatch": {
+        **copy.deepcopy(_COMMON),
+        "backend": "cuda-patchmatch",
+        # PatchMatch picks sources per pixel, so it gets more of them (COLMAP's undistorter
+        # lists 20).
+        "views": {**_COMMON["views"], "num_sources": 10},
+        "patch_match": {"max_image_size": -1, "window_radius": 5, "window_step": 1,
+                        "num_samples": 15, "num_iterations": 5, "ncc_sigma": 0.6,
+                        "sigma_color": 0.2, "min_triangulation_angle": 1.0,
+                        "incident_angle_sigma": 0.9, "geom_consistency": True,
+                        "geom_consistency_regularizer": 0.3, "geom_consistency_max_cost": 3.0,
+                        "filter": True, "filter_min_ncc": 0.1,
+                        "filter_min_triangulation_angle": 3.0, "filter_min_num_consistent": 2,
+                        "filter_geom_consistency_max_cost": 1.0, "gpu_index": "-1",
+                        "depth_min": -1.0, "depth_max": -1.0},
+    },
+}
+# Fusion at the image size: ~40 % less stage time, ~6 points less coverage (flat-urban seq1:
+# 79.5 % vs 85.7 %, 125 s vs 193 s on the shared 2-core machine).
+CONFS["cpu-planesweep-fast"] = {**copy.deepcopy(CONFS["cpu-planesweep"]), "fusion_upsample": 1}
+CONFS["auto"] = {**copy.deepcopy(CONFS["cpu-planesweep"]), "backend": "auto"}
+
+def cuda_available() -> bool:
+    """Whether this pycolmap build has CUDA (PatchMatch needs it)."""
+    import pycolmap
+
+    return bool(getattr(pycolmap, "has_cuda", False))
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def resolve_conf(conf: dict | str) -> dict:
+    """The full conf that runs: the preset of ``conf['backend']`` (``auto`` picks
+    ``cuda-patchmatch`` where pycolmap has CUDA, else ``cpu-planesweep``) with ``conf`` merged
+    over it; ``backend`` is the back-end that will run."""
+    if isinstance(conf, str):
+        if conf not in CONFS:
+            raise InputError(f"unknown dense conf {conf!r}; choose one of {sorted(CONFS)}")
+        conf = CONFS[conf]
+    backend = conf.get("backend", "auto")
+    if backend == "auto":
+        backend = "cuda-patchmatch" if cuda_available() else "cpu-planesweep"
+        # An auto conf carries the CPU preset's values; only its non-default keys override.
+        over = {k: v for k, v in conf.items() if CONFS["auto"].get(k) != v and k != "backend"}
+    else:
+        over = {k: v for k, v in conf.items() if k != "backend"}
+    if backend not in ("cpu-planesweep", "cuda-patchmatch"):
+        raise InputError(f"dense conf: backend must be auto, cpu-planesweep or cuda-patchmatch, "
+                         f"got {backend!r}")  # fmt: skip
+    if backend == "cuda-patchmatch" and not cuda_available():
+        raise InputError("dense conf: backend cuda-patchmatch needs pycolmap with CUDA "
+                         "(pip install pycolmap-cuda12, the 'cuda' extra, on a CUDA machine); "
+                         "use cpu-planesweep or auto here")  # fmt: skip
+    out = _merge(CONFS[backend], over)
+    out["backend"] = backend
+    return out
+
+
+def depth_relpath(name: str) -> str:
+    """``depth/<image name without extension>.npy`` (sub-folders of the name kept)."""
+    p = Path(name)
+    return (Path("depth") / p.with_suffix(".npy")).as_posix()
+
+
+def _load_masks(mask_dir: Path | None, names, cameras) -> dict[str, np.ndarray] | None:
+    if mask_dir is None:
+        return None
+    mask_dir = Path(mask_dir)
+    if not mask_dir.is_dir():
+        raise InputError(f"{mask_dir}: mask folder missing")
+    out = {}
+    for n in names:
+        cands = [mask_dir / f"{n}.png", mask_dir / n, mask_dir / f"{Path(n).stem}.png"]
+        p = next((c for c in cands if c.is_file()), None)
+        if p is None:
+            continue
+        m = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if m is None:
+            raise InputError(f"{p}: unreadable mask image")
+        cam = cameras[n]
+        if m.shape != cam.shape:
+            m = cv2.resize(m, (cam.width, cam.height), interpolation=cv2.INTER_NEAREST)
+        out[n] = m > 0
+    return out
+
+
+def _fingerprint(workspace: Path, model, frames, conf, extra, masks) -> str:
+    """Inputs of the stage: the sparse model (content), the images (name, size, mtime: hashing
+    thousands of frames would cost more than it saves), masks (content), frames, conf."""
+    h = hashlib.sha256()
+    for f in sorted((workspace / "sparse").glob("*")):
+        if f.is_file():
+            h.update(f.name.encode() + sha256_file(f).encode())
+    for n in model.names:
+        st = model.image_path(n).stat()
+        h.update(f"{n}:{st.st_size}:{st.st_mtime_ns}".encode())
+    if masks is not None:
+        for f in sorted(Path(masks).rglob("*.png")):
+            h.update(f.name.encode() + sha256_file(f).encode())
+    h.update(json.dumps({"frames": frames, "conf": conf, "extra": extra, "code": _code_hash()},
+                        sort_keys=True, default=str).encode())  # fmt: skip
+    return h.hexdigest()
+
+
+def _code_hash() -> str:
+    """sha256 of this package's sources: a code change invalidates the stage record."""
+    h = hashlib.sha256()
+    for f in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(f.name.encode() + f.read_bytes())
+    return h.hexdigest()
+
+
+def _versions() -> dict:
+    import open3d
+    import pycolmap
+
+    from .. import __version__ as uv
+
+    return {"uavid3d": uv, "pycolmap": pycolmap.__version__, "pycolmap_cuda": cuda_available(),
+            "open3d": open3d.__version__, "opencv": cv2.__version__, "numpy": np.__version__,
+            "uavid3d.mvs code sha256": _code_hash()}  # fmt: skip
+
+
+def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | None = None,
+         overwrite: bool = False, lidar: list[Path] | None = None,
+         lidar_shift=(0.0, 0.0, 0.0), masks: Path | None = None) -> Path:  # fmt: skip
+    """Run the dense stage; see the module docstring for inputs and outputs. Returns the path
+    of the stage record ``out/dense.json``."""
+    workspace, out = Path(workspace), Path(out)
+    conf = resolve_conf(conf)
+    model = colmap_io.read_workspace(workspace)
+    if frames is None:
+        frames = list(model.names)
+    missing = [f for f in frames if f not in model.cameras]
+    if missing:
+        raise InputError(f"{workspace / 'sparse'}: frames not posed in the model: {missing[:5]}"
+                         + (" ..." if len(missing) > 5 else ""))  # fmt: skip
+    lidar = [Path(p) for p in (lidar or [])]
+    extra = {"lidar": [str(p) for p in lidar], "lidar_shift": [float(v) for v in lidar_shift],
+             "masks": str(masks) if masks else None}  # fmt: skip
+    fp = _fingerprint(workspace, model, frames, conf, extra, masks)
+    rec_path = out / "dense.json"
+    if rec_path.exists() and not overwrite:
+        try:
+            rec = json.loads(rec_path.read_text())
+            if rec.get("fingerprint") == fp and all(
+                (out / rel).is_file() and sha256_file(out / rel) == dig
+                for rel, dig in rec.get("outputs", {}).items()
+            ):
+                log.info("dense stage: %s is up to date (back-end %s)", rec_path, rec["backend"])
+                return rec_path
+        except (json.JSONDecodeError, KeyError, OSError):
+            pass
+    with_unlink = rec_path.exists()
+    if with_unlink:
+        rec_path.unlink()  # outputs are being rewritten: never leave a stale record beside them
+    out.mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
+    c_start = time.process_time()  # CPU seconds of all threads: comparable on a shared machine
+    backend = conf["backend"]
+    log.info("dense stage: back-end %s on %d frames of %s", backend, len(frames), workspace)
+    cv2.setNumThreads(int(conf["num_threads"]) if conf["num_threads"] > 0 else -1)
+
+    # -- views and depth ranges -------------------------------------------------------------
+    vc = conf["views"]
+    pool = list(model.names) if backend == "cpu-planesweep" else list(frames)
+    sel = dict(min_angle_deg=vc["min_angle_deg"], opt_angle_deg=vc["opt_angle_deg"],
+               max_angle_deg=vc["max_angle_deg"])  # fmt: skip
+    sources = {f: views.select_sources(model, f, pool, vc["num_sources"], **sel) for f in frames}
+    neighbours = {f: views.select_sources(model, f, frames, vc["num_consistency"], **sel)
+                  for f in frames}  # fmt: skip
+    dr = conf["depth_range"]
+    ranges = {f: views.depth_range(model, f, lo_pct=dr["lo_pct"], hi_pct=dr["hi_pct"],
+                                   margin=tuple(dr["margin"]), clip=dr["clip"]) for f in frames}  # fmt: skip
+
+    # -- the MVS workspace -------------------------------------------------------------------
+    mvs = out / "mvs"
+    colmap_io.write_workspace(mvs, model.names, model.cameras, model.poses,
+                              image_dir=workspace / "images", points=model.points,
+                              observations=model.observations if model.observations else None,
+                              shift_principal_point=True)  # fmt: skip
+    colmap_io.write_configs(mvs, frames, sources)
+    mask_arrays = _load_masks(masks, frames, model.cameras)
+    mask_dir = None
+    if mask_arrays:
+        mask_dir = mvs / "masks"
+        for n, m in mask_arrays.items():
+            ok, buf = cv2.imencode(".png", m.astype(np.uint8) * 255)
+            atomic_write_bytes(mask_dir / f"{n}.png", buf.tobytes())
+
+    # -- depth maps --------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    c0 = time.process_time()
+    if backend == "cpu-planesweep":
+        from .cpu import run_cpu
+
+        per_frame = run_cpu(model, mvs, frames, sources, neighbours, ranges, conf, mask_arrays)
+    else:
+        from .cuda import run_cuda
+
+        per_frame = run_cuda(mvs, frames, conf["patch_match"], num_threads=conf["num_threads"])
+    t_mvs = time.perf_counter() - t0
+    c_mvs = time.process_time() - c0
+
+    # -- fusion, cleaning --------------------------------------------------------------------
+    t0 = time.perf_counter()
+    fws = prepare_fusion_maps(mvs, out / "fusion", frames, int(conf["fusion_upsample"]))
+    pts, nrm = fuse(fws, out / "fused.ply", options=conf["fusion"],
+                    mask_dir=mask_dir, num_threads=conf["num_threads"])  # fmt: skip
+    if not conf.get("keep_intermediate", False):
+        # The upsampled maps (~35 MB a frame) and the raw cloud are derived data.
+        (out / "fused.ply").unlink(missing_ok=True)
+        if fws != mvs:
+            shutil.rmtree(fws / "stereo", ignore_errors=True)
+            shutil.rmtree(fws / "images", ignore_errors=True)
+    t_fuse = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    keep = clean_cloud(pts, **conf["clean"])
+    cloud = pts[keep]
+    _write_ply(out / "dense_cloud.ply", cloud, nrm[keep] if len(nrm) == len(pts) else None)
+    t_clean = time.perf_counter() - t0
+
+    # -- labels ------------------------------------------------------------------------------
+    t0 = time.perf_counter()
+    lc = conf["labels"]
+    outputs = {}
+    label_stats = {}
+    views_for_qa = []
+    # float32 is exact enough near the origin of the shifted world frame and halves the
+    # projector's memory traffic.
+    for n, d in render_labels(cloud.astype(np.float32), model.cameras, model.poses, frames,
+                              label_size=lc["size"], masks=mask_arrays,
+                              window=tuple(lc["window"]) if lc["window"] else None,
+                              rel_threshold=lc["rel_threshold"], max_depth=lc["max_depth"]):  # fmt: skip
+        rel = depth_relpath(n)
+        buf = io.BytesIO()
+        np.save(buf, d.astype(np.float32))
+        atomic_write_bytes(out / rel, buf.getvalue())
+        outputs[rel] = None
+        cam = model.cameras[n]
+        if d.shape != cam.shape:
+            cam = cam.resize(d.shape[1], d.shape[0])
+        views_for_qa.append((cam, model.poses[n], d))
+        v = d[d > 0]
+        label_stats[n] = {"labelled": float((d > 0).mean()),
+                          "depth_min": float(v.min()) if len(v) else None,
+                          "depth_median": float(np.median(v)) if len(v) else None,
+                          "depth_max": float(v.max()) if len(v) else None}  # fmt: skip
+    t_labels = time.perf_counter() - t0
+
+    # -- LiDAR roof check --------------------------------------------------------------------
+    roof = None
+    if lidar:
+        from .qa import lidar_check, read_lidar_points
+
+        lo, hi = cloud.min(axis=0) - 5.0, cloud.max(axis=0) + 5.0
+        L = read_lidar_points(lidar, classes=tuple(conf["lidar"]["classes"]), shift=lidar_shift,
+                              bbox=(lo, hi))  # fmt: skip
+        roof = lidar_check(cloud, L, views=views_for_qa, k=conf["lidar"]["k"])
+        roof["classes"] = list(conf["lidar"]["classes"])
+        log.info("LiDAR roof check: %s", roof["point_to_surface"])
+
+    frames_qa = {n: {**per_frame.get(n, {}), **label_stats.get(n, {})} for n in frames}
+    t_total = time.perf_counter() - t_start
+    qa = {
+        "backend": backend,
+        "cuda_available": cuda_available(),
+        "n_frames": len(frames),
+        "n_fused_points": int(len(pts)),
+        "n_cloud_points": int(len(cloud)),
+        "times_s": {"mvs": t_mvs, "mvs_per_frame": t_mvs / max(len(frames), 1), "fusion": t_fuse,
+                    "clean": t_clean, "labels": t_labels, "total": t_total,
+                    "mvs_cpu": c_mvs, "total_cpu": time.process_time() - c_start},  # fmt: skip
+        "mean_labelled": float(np.mean([s["labelled"] for s in label_stats.values()])),
+        "lidar_roof_check": roof,
+        "frames": frames_qa,
+    }
+    atomic_write_json(out / "qa.json", qa)
+    outputs["qa.json"] = None
+    outputs["dense_cloud.ply"] = None
+    if (out / "fused.ply").exists():
+        outputs["fused.ply"] = None
+    outputs = {rel: sha256_file(out / rel) for rel in outputs}
+    record = {"stage": "dense", "backend": backend, "fingerprint": fp, "conf": conf,
+              "workspace": str(workspace), "frames": frames, "inputs": extra,
+              "outputs": outputs, "versions": _versions(), "times_s": qa["times_s"]}  # fmt: skip
+    atomic_write_json(rec_path, record)
+    log.info("dense stage done with back-end %s in %.1fs: %s", backend, t_total, rec_path)
+    return rec_path
+
+
+def _write_ply(path: Path, points: np.ndarray, normals: np.ndarray | None) -> None:
+    """Binary PLY with float32 positions and normals (half the size of open3d's legacy
+    float64 writer; the world frame is shifted near the origin, so float32 is exact enough)."""
+    import open3d as o3d
+
+    pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(points.astype(np.float32)))
+    if normals is not None:
+        pc.point.normals = o3d.core.Tensor(normals.astype(np.float32))
+    tmp = path.with_name(f".{path.name}.tmp.ply")
+    o3d.t.io.write_point_cloud(str(tmp), pc, write_ascii=False)
+    os.replace(tmp, path)
