@@ -18,6 +18,9 @@ from .errors import InputError
 
 # Modules that provide commands, in the order `--help` lists them.
 COMMAND_MODULES = [
+    "uavid3d.demo",
+    "uavid3d.synth.cli",
+    "uavid3d.build.cli",
     "uavid3d.gdem",
     "uavid3d.calibrate",
     "uavid3d.evaluate",

@@ -27,7 +27,7 @@ georef:
   lidar: {files: ["lidar/*.laz", "lidar/*.las"], vertical_datum: DHHN2016, classes: [2, 6]}
 sparse: {min_track_length: 3, max_reproj_error: 1.5}
 depth_range: [30.0, 150.0]
-gdem: {files: ["gdem/*.tif"], vertical_datum: ellipsoidal}
+gdem: {files: ["gdem/*.tif"], vertical_datum: ellipsoidal, vertical_offset_m: -45.3}
 scenes:
   - scene: flat-urban-a
     sequences:

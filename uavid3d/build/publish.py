@@ -169,6 +169,15 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
         writer.add_frame(r, None, None)
     for name in ("cameras.bin", "images.bin", "points3D.bin"):
         writer.add_file(f"colmap/{name}", (Path(georeg_dir) / "model" / name).read_bytes())
+    if recipe.gdem is not None:
+        # The DEM travels with the scene (in the manifest), so TanDepth finds it wherever the
+        # dataset is copied; sources name it relative to the scene folder.
+        names = []
+        for dem in recipe.resolve_glob(recipe.gdem.files):
+            writer.add_file(f"gdem/{dem.name}", dem.read_bytes())
+            names.append(f"gdem/{dem.name}")
+        sources["gdem"] = {"files": names, "vertical_datum": recipe.gdem.vertical_datum,
+                           "vertical_offset_m": recipe.gdem.vertical_offset_m}  # fmt: skip
     hist = histograms(rows)
     n = len(frames_info["frames"])
     report = {

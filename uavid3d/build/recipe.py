@@ -197,6 +197,9 @@ class SparseSpec:
 class GdemSpec:
     files: list[str]
     vertical_datum: str = "ellipsoidal"
+    # DEM height -> scene height (metres), stated explicitly because pyproj here has no geoid
+    # grids (docs/conventions.md): e.g. -N for an ellipsoidal DEM and an orthometric scene.
+    vertical_offset_m: float | None = None
 
 
 @dataclass
