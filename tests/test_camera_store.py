@@ -218,3 +218,14 @@ def test_scene_json_is_documented_fields(tmp_path):
     for key in ("crs", "global_shift", "vertical_datum", "depth_range", "image_size",
                 "depth_format", "depth_scale", "sources", "format_version"):  # fmt: skip
         assert key in d
+
+
+def test_published_files_are_readable_by_others(tmp_path):
+    import os
+    import stat
+
+    _write_scene(tmp_path)
+    mode = (tmp_path / "scene-a" / "frames.csv").stat().st_mode
+    umask = os.umask(0)
+    os.umask(umask)
+    assert stat.S_IMODE(mode) == 0o666 & ~umask

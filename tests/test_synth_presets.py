@@ -4,6 +4,8 @@ sequence with the GT's relative rotations (slow)."""
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -19,7 +21,7 @@ def rendered(request):
     from uavid3d.synth.render import Renderer
 
     p = PRESETS[request.param].with_overrides(size=(48, 96), frames=9)
-    w = build_world(p, 11)
+    w = build_world(p, int(os.environ.get("UAVID3D_SYNTH_SEED", "11")))
     cam = make_camera(p.camera)
     r = Renderer(w)
     out = []
@@ -38,7 +40,6 @@ def _slope_deg(w, area):
     return np.degrees(np.arctan(np.hypot(gx, gy)[inside]))
 
 
-@pytest.mark.slow
 def test_preset_geometry(rendered):
     p, w, frames = rendered
     lo, hi = p.depth_range
@@ -63,8 +64,9 @@ def test_preset_geometry(rendered):
     mats = np.concatenate([f.material.ravel() for *_, f in frames])
     from uavid3d.synth import materials as M
 
-    if p.name == "hilly-lake":
-        assert np.mean(mats == M.WATER) > 0.02
+    if p.name == "hilly-lake":  # the lake is in area a
+        wet = [np.mean(f.material == M.WATER) for s, *_, f in frames if s.area == "a"]
+        assert np.mean(wet) > 0.02, wet
     if p.name == "flat-urban":
         assert np.mean(np.isin(mats, M.BUILDING)) > 0.05
 

@@ -70,6 +70,10 @@ class StoreError(InputError):
 
 
 # -- atomic writes -----------------------------------------------------------------------------
+_UMASK = os.umask(0)
+os.umask(_UMASK)
+
+
 @contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
     """Open a temp file beside ``path``; on success fsync it and ``os.replace`` it onto
@@ -82,6 +86,8 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb") -> Iterator:
             yield f
             f.flush()
             os.fsync(f.fileno())
+        # mkstemp makes 0600 files; published data gets the usual mode (0666 minus umask).
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

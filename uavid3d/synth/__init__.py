@@ -3,6 +3,12 @@ data has (DESIGN.md section 8; units, frames and datums in ``docs/conventions.md
 
     from uavid3d.synth import generate, PRESETS, build_world
     generate("flat-urban", "out/", seed=0)          # CLI: uavid3d synth flat-urban --out out/
+    world = build_world(PRESETS["tiny"], seed=0)    # ground truth: world.surface_height(x, y)
+
+``generate(preset, out, *, seed=0, frames=None, size=None, preview=False, distortion=None,
+video=False)``: ``frames`` per sequence and ``size`` (H, W) default to the preset's (512x1024
+for the paper presets, 96x192 for ``tiny``); ``distortion=True`` renders the raw frames through
+a wide-angle lens (OpenCV k1, k2, p1, p2 in world.json) while gt/ stays pinhole.
 
 Output folder (``generate`` returns it)::
 
@@ -14,7 +20,9 @@ Output folder (``generate`` returns it)::
     sequences/<seq>/Images/000000.png ...   raw video frames (8-bit RGB; distorted when the
                                     camera has lens distortion), UAVid-style
     sequences/<seq>/Labels/000000.png ...   UAVid colour labels (8 classes) of the same frames
-    lidar/als_<E>_<N>.laz|las       ALS tiles of the older epoch: LAS 1.4 point format 6, WKT CRS
+    sequences/<seq>/<seq>.mp4       with ``video=True``: the frames as MPEG-4 video at the fps
+    lidar/als_<E>_<N>.laz|las       ALS tiles of the older epoch (LAZ for the paper presets, LAS
+                                    and LAZ alternating for tiny): LAS 1.4 point format 6, WKT CRS
                                     VLR (compound projected + orthometric height, e.g.
                                     EPSG:25832+7837), unshifted coordinates, ASPRS classes
                                     2 ground, 5 vegetation, 6 building, 9 water, 1 other

@@ -258,9 +258,7 @@ def generate(
         from .preview import write_preview
 
         t0 = time.perf_counter()
-        write_preview(
-            out / "preview.png", world, cam, preview_frame[0], preview_frame[1], scans, gd
-        )
+        write_preview(out / "preview.png", world, cam, *preview_frame, scans, gd, renderer=renderer)
         tm["preview_s"] = time.perf_counter() - t0
     tm["total_s"] = time.perf_counter() - t_start
     return out

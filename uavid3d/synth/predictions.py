@@ -85,15 +85,28 @@ def model_card(m: PredictionModel) -> dict:
 
 
 def _random_field(rng, shape, corr_px):
-    """Zero-mean unit-std Gaussian random field with a correlation length of ``corr_px``."""
+    """Zero-mean unit-std Gaussian random field with a correlation length of ``corr_px``
+    (white noise on a grid ~corr/4 coarser, blurred, upsampled: cheap at any length)."""
     H, W = shape
     f = max(corr_px / 4.0, 1.0)
     h, w = max(int(np.ceil(H / f)) + 4, 4), max(int(np.ceil(W / f)) + 4, 4)
-    g = rng.standard_normal((h, w)).astype(np.float32)
+    g = rng.standard_normal((h, w), dtype=np.float32)
     g = cv2.GaussianBlur(g, (0, 0), max(corr_px / f / 2.0, 0.5))
-    g = cv2.resize(g, (int(w * f), int(h * f)), interpolation=cv2.INTER_CUBIC)[:H, :W]
+    if f > 1.0:
+        g = cv2.resize(g, (int(w * f), int(h * f)), interpolation=cv2.INTER_LINEAR)
+    g = g[:H, :W]
     g -= g.mean()
     return g / max(float(g.std()), 1e-9)
+
+
+def _smooth(a, sigma):
+    """A wide Gaussian blur, done at a quarter resolution (the result is smooth anyway)."""
+    H, W = a.shape
+    if sigma < 8 or min(H, W) < 64:
+        return cv2.GaussianBlur(a, (0, 0), sigma)
+    small = cv2.resize(a, (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma / 4)
+    return cv2.resize(small, (W, H), interpolation=cv2.INTER_LINEAR)
 
 
 class SequencePredictor:
@@ -115,6 +128,15 @@ class SequencePredictor:
         self.log_scale = np.cumsum(steps) - steps[0]
         vv = (np.arange(H, dtype=np.float32) + 0.5) / H - 0.5
         self.ramp = np.repeat(vv[:, None], W, axis=1)
+        # fine noise fields, drawn once per sequence; each frame takes a random window of them
+        # (white noise per frame at full resolution would dominate the cost)
+        self.pad = 64
+        self.fine = _random_field(rng, (H + self.pad, W + self.pad), 1.5)
+        self.vegf = _random_field(rng, (H + self.pad, W + self.pad), max(W / 200.0, 2.0))
+
+    def _window(self, rng, field, shape):
+        dy, dx = rng.integers(0, self.pad, 2)
+        return field[dy : dy + shape[0], dx : dx + shape[1]]
 
     def predict(self, index: int, depth: np.ndarray, material: np.ndarray) -> np.ndarray:
         m = self.m
@@ -131,13 +153,13 @@ class SequencePredictor:
         L += (self.tilt + rng.normal(0, m.tilt_sigma * 0.2)) * self.ramp
         veg = np.isin(material, (M.CANOPY, M.CONIFER, M.BUSH, M.TRUNK)).astype(np.float32)
         if veg.any():
-            Ls = cv2.GaussianBlur(L, (0, 0), max(W / 80.0, 2.0))
-            vn = _random_field(rng, (H, W), max(W / 200.0, 2.0))
+            Ls = _smooth(L, max(W / 80.0, 2.0))
+            vn = self._window(rng, self.vegf, (H, W))
             L += veg * (m.veg_flatten * (Ls - L) + m.veg_noise * vn)
         water = (material == M.WATER).astype(np.float32)
         if water.any():
             L += water * (m.water_bias + m.water_noise * _random_field(rng, (H, W), W / 40.0))
-        L += m.noise_sigma * _random_field(rng, (H, W), 1.5)
+        L += m.noise_sigma * self._window(rng, self.fine, (H, W))
         d = np.exp(-L)
         if m.edge_blur_px > 0:
             d = cv2.GaussianBlur(d, (0, 0), m.edge_blur_px * W / 1024.0 + 0.3)

@@ -447,9 +447,9 @@ _add(
                 pitch_deg=38.0,
                 speed_mps=4.0,
                 heading_deg=0.0,  # toward the lake, from its southern shore
-                offset_m=(0.0, -195.0),
+                offset_m=(0.0, -185.0),
             ),
-            SequenceSpec("seq2", "a", "orbit", agl_m=35.0, pitch_deg=40.0, offset_m=(0.0, -130.0)),
+            SequenceSpec("seq2", "a", "orbit", agl_m=35.0, pitch_deg=40.0, offset_m=(0.0, -118.0)),
             SequenceSpec("seq3", "b", "forward", agl_m=33.0, pitch_deg=38.0, speed_mps=4.0),
         ),
         gdem=GdemSpec(noise_m=2.0),

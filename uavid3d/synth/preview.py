@@ -21,7 +21,9 @@ _ASPRS_COLORS = {
 }
 
 
-def write_preview(path: Path, world, camera, f: dict, fr, scans: dict, gd: dict) -> None:
+def write_preview(
+    path: Path, world, camera, f: dict, fr, scans: dict, gd: dict, renderer=None
+) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -81,7 +83,7 @@ def write_preview(path: Path, world, camera, f: dict, fr, scans: dict, gd: dict)
     ar = world.area(f["area"])
     size = 2 * min(ar.half, 260.0)
     mx0, my0 = ar.cx - size / 2, ar.cy - size / 2
-    ortho = Renderer(world).render_ortho(mx0, my0, size, 480)
+    ortho = (renderer or Renderer(world)).render_ortho(mx0, my0, size, 480)
     ext = (mx0, mx0 + size, my0, my0 + size)
     ax[5].imshow(ortho, extent=ext)
     for s in p.sequences:

@@ -83,6 +83,7 @@ class Renderer:
         self.haze_rgb = srgb_to_linear((196, 206, 216))
         self.spec = r
         self._ray_cache: dict = {}
+        self._pool = None
 
     # -- public ------------------------------------------------------------------------------
     def render(self, camera: Camera, cam_from_world: np.ndarray, *, distortion=None,
@@ -108,7 +109,7 @@ class Renderer:
         miss = np.flatnonzero(prim < 0)
         if len(miss) == 0:  # the common case: no sky, no scatter needed
             depth = t.astype(np.float32)
-            color, mat_img, nrm_img = self._shade(C, dw, t, prim, bary, nflat, camera)
+            color, mat_img, nrm_img = self._shade_split(C, dw, t, prim, bary, nflat, camera)
         else:
             hit = np.flatnonzero(prim >= 0)
             depth = np.zeros(n_pix, np.float32)
@@ -119,7 +120,7 @@ class Renderer:
             d = dw[miss] / np.linalg.norm(dw[miss], axis=1, keepdims=True)
             color[miss] = self._sky(d)
             if len(hit):
-                color[hit], mat_img[hit], nrm_img[hit] = self._shade(
+                color[hit], mat_img[hit], nrm_img[hit] = self._shade_split(
                     C, dw[hit], t[hit], prim[hit], bary[hit], nflat[hit], camera
                 )
         rgb = self._camera_post(color.reshape(H, W, 3), camera, noise_key)
@@ -154,6 +155,24 @@ class Renderer:
         return (np.clip(x, 0, 1) ** (1 / 2.2) * 255).astype(np.uint8).reshape(n_px, n_px, 3)
 
     # -- internals ---------------------------------------------------------------------------
+    def _shade_split(self, C, dw, t, prim, bary, nflat, camera):
+        """:meth:`_shade` on two halves of the pixels in two threads (numpy and open3d release
+        the GIL; shading is per pixel, so the result is the same as in one piece)."""
+        n = len(t)
+        if n < 100_000:
+            return self._shade(C, dw, t, prim, bary, nflat, camera)
+        if self._pool is None:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self._pool = ThreadPoolExecutor(max_workers=1)
+        h = n // 2
+        fut = self._pool.submit(
+            self._shade, C, dw[h:], t[h:], prim[h:], bary[h:], nflat[h:], camera
+        )
+        a = self._shade(C, dw[:h], t[:h], prim[:h], bary[:h], nflat[:h], camera)
+        b = fut.result()
+        return tuple(np.concatenate([x, y]) for x, y in zip(a, b, strict=True))
+
     def _sky(self, d):
         up = np.clip(d[:, 2], -0.2, 1.0)[:, None]
         horizon = srgb_to_linear((200, 210, 222))

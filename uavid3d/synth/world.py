@@ -664,9 +664,9 @@ def build_world(preset: Preset, seed: int = 0) -> World:
     for ar in areas:
         if ar.spec.lake:
             R = ar.spec.lake_radius_m
-            lk = {"cx": ar.cx + trng.uniform(-20, 20), "cy": ar.cy + trng.uniform(-20, 20),
+            lk = {"cx": ar.cx + trng.uniform(-8, 8), "cy": ar.cy + trng.uniform(-8, 8),
                   "R": R / 0.94, "depth": 9.0, "bowl": 0.6 * t.hill_amplitude_m,
-                  "harm": np.array([[trng.uniform(0.08, 0.18), trng.uniform(0, 6.3)],
+                  "harm": np.array([[trng.uniform(0.05, 0.12), trng.uniform(0, 6.3)],
                                     [trng.uniform(0.03, 0.08), trng.uniform(0, 6.3)]])}  # fmt: skip
             hf.lakes.append(lk)
             # the design level: the lowest terrain around the basin, so the lake sits in a
