@@ -37,9 +37,14 @@ def test_image_folder_sampling_kinds_and_resize(tmp_path):
     d.mkdir(parents=True)
     for i in range(12):
         cv2.imwrite(str(d / f"{i:06d}.png"), texture(rng, 90, 160))
+    (tmp_path / "masks" / "seqA").mkdir(parents=True)
+    horizon = np.full((90, 160), 255, np.uint8)
+    horizon[:30] = 0
+    cv2.imwrite(str(tmp_path / "masks" / "seqA" / "000003.png"), horizon)
     r = recipe_for(tmp_path, [{"name": "seqA", "images": "seqA/Images"}],
                    frames={"size": [64, 128], "source_fps": 6.0, "sample_fps": 2.0, "dense_every": 2},
-                   camera={"model": "PINHOLE", "params": [150.0, 150.0, 80.0, 45.0]})  # fmt: skip
+                   camera={"model": "PINHOLE", "params": [150.0, 150.0, 80.0, 45.0]},
+                   masks="masks/{sequence}")  # fmt: skip
     out = tmp_path / "out"
     frames_stage.main({}, r, out)
     info = json.loads((out / "frames.json").read_text())
@@ -48,6 +53,9 @@ def test_image_folder_sampling_kinds_and_resize(tmp_path):
     assert info["frames"][1]["frame_id"] == "seqA_000003" and info["frames"][1]["time_s"] == 0.5
     img = cv2.imread(str(out / info["frames"][0]["image"]))
     assert img.shape == (64, 128, 3)
+    assert [("mask" in f) for f in info["frames"]] == [False, True, False, False]
+    m = cv2.imread(str(out / info["frames"][1]["mask"]), cv2.IMREAD_GRAYSCALE)
+    assert m.shape == (64, 128) and (m[:20] == 0).all() and (m[23:] == 255).all()
     K = info["sequences"]["seqA"]["camera"]["params"]
     assert np.allclose(K, [150 * 128 / 160, 150 * 64 / 90, 80 * 128 / 160, 45 * 64 / 90])
 
@@ -116,7 +124,11 @@ def test_sparse_depth_on_a_synthetic_reconstruction(tmp_path):
     rec.write_binary(str(tmp_path / "georeg" / "model"))
     frames = [{"frame_id": f"s_{k:06d}", "sequence": "s", "index": k, "kind": "sparse",
                "image": f"images/{rec.images[i].name}"} for k, i in enumerate(sorted(rec.reg_image_ids()))]  # fmt: skip
-    (tmp_path / "frames").mkdir()
+    (tmp_path / "frames" / "masks").mkdir(parents=True)
+    mask = np.full((240, 320), 255, np.uint8)
+    mask[:, :160] = 0  # a horizon-like mask on frame 1: no labels on the left half
+    cv2.imwrite(str(tmp_path / "frames" / "masks" / "s_000001.png"), mask)
+    frames[1]["mask"] = "masks/s_000001.png"
     (tmp_path / "frames" / "frames.json").write_text(json.dumps({"size": [240, 320], "sequences": {}, "frames": frames}))
     out = tmp_path / "sparse"
     sparse_stage.main({"min_track_length": 3, "max_reproj_error": 1.0}, tmp_path / "frames", tmp_path / "georeg", out)
@@ -128,7 +140,11 @@ def test_sparse_depth_on_a_synthetic_reconstruction(tmp_path):
         d = np.load(out / "depth" / f"s_{k:06d}.npy")
         cam = from_pycolmap(rec.cameras[im.camera_id])
         T = pose_from_pycolmap(im.cam_from_world())
-        assert np.array_equal(d, project_points(pts, cam, T))  # the shared projector, unchanged
+        want = project_points(pts, cam, T)  # the shared projector, unchanged
+        if k == 1:
+            assert (want[:, :160] > 0).any() and not (d[:, :160] > 0).any()
+            want[:, :160] = 0
+        assert np.array_equal(d, want)
         assert d.dtype == np.float32 and (d > 0).sum() == summary["frames"][f"s_{k:06d}"]["pixels"]
         # A labelled pixel holds the z-depth of the nearest point that projects there.
         pc = pts @ T[:3, :3].T + T[:3, 3]
@@ -138,7 +154,7 @@ def test_sparse_depth_on_a_synthetic_reconstruction(tmp_path):
         lab = d[uv[inside, 1], uv[inside, 0]]
         z = pc[inside, 2].astype(np.float32)
         hit = lab > 0
-        assert hit.mean() > 0.5 and np.all(lab[hit] <= z[hit] * (1 + 1e-6))
+        assert hit.mean() > (0.25 if k == 1 else 0.5) and np.all(lab[hit] <= z[hit] * (1 + 1e-6))
         assert np.mean(np.isclose(lab[hit], z[hit], rtol=1e-6)) > 0.9
 
 

@@ -9,9 +9,19 @@ import pycolmap
 import pyproj
 import pytest
 
-from uavid3d.build.georeg import (align_line, lidar_crs, lidar_normals, read_flightlog, read_gcp_file,
-                                  read_lidar, robust_refine, scaled_icp, sim3_from_matrix, sim3_matrix,
-                                  statistical_outlier_removal)  # fmt: skip
+from uavid3d.build.georeg import (
+    align_line,
+    lidar_crs,
+    lidar_normals,
+    read_flightlog,
+    read_gcp_file,
+    read_lidar,
+    robust_refine,
+    scaled_icp,
+    sim3_from_matrix,
+    sim3_matrix,
+    statistical_outlier_removal,  # fmt: skip
+)
 from uavid3d.errors import InputError
 
 

@@ -7,9 +7,16 @@ from __future__ import annotations
 import json
 import shutil
 
+import numpy as np
 import pytest
-from test_build_support import (TINY_RECIPE, manifest, run_cli, tiny_recipe,  # noqa: F401 (fixtures)
-                                tiny_reference, tiny_world)  # fmt: skip
+from test_build_support import (  # noqa: F401 (fixtures)
+    TINY_RECIPE,
+    manifest,
+    run_cli,
+    tiny_recipe,
+    tiny_reference,  # fmt: skip
+    tiny_world,
+)
 
 from uavid3d.build.executor import DaskExecutor, LocalExecutor, ProcessExecutor, make_executor
 from uavid3d.build.pipeline import KillHook, run_build, stage_names, workdir_lock
@@ -93,6 +100,9 @@ def test_until_and_rerun_from(tiny_recipe, tiny_reference, tmp_path):  # noqa: F
     res = run_build(tiny_recipe, wd, rerun_from="sparse")
     assert res.stages["georeg"]["status"] == "cached" and res.stages["sparse"]["status"] == "built"
     assert differing(manifest(wd), tiny_reference[1]) == []
+    res = run_build(tiny_recipe, wd, overwrite=True)
+    assert {s["status"] for s in res.stages.values()} == {"built"}
+    assert differing(manifest(wd), tiny_reference[1]) == []
     with pytest.raises(InputError, match="--until: unknown stage 'mvs'"):
         run_build(tiny_recipe, wd, until="mvs")
 
@@ -156,3 +166,38 @@ def test_dask_scheduler_address_and_process_pool(tiny_recipe, tiny_reference, tm
     assert differing(manifest(tmp_path / "dask"), tiny_reference[1]) == []
     run_build(tiny_recipe, tmp_path / "proc", scheduler="processes", workers=2)
     assert differing(manifest(tmp_path / "proc"), tiny_reference[1]) == []
+
+
+def _fake_dense_run(build, out):
+    """A stand-in dense stage: a constant 42 m label for the frames the recipe marks dense."""
+    import numpy as np
+
+    frames = json.loads((build.dir("frames") / "frames.json").read_text())["frames"]
+    (out / "depth").mkdir(parents=True, exist_ok=True)
+    H, W = build.recipe.frames.size
+    n = 0
+    for f in frames:
+        if f["kind"] == "dense":
+            np.save(out / "depth" / f"{f['frame_id']}.npy", np.full((H, W), 42.0, np.float32))
+            n += 1
+    return {"frames": n}
+
+
+def test_a_registered_dense_stage_feeds_publish(tiny_recipe, tmp_path):  # noqa: F811
+    from uavid3d.build.pipeline import STAGES, Stage, register_stage
+
+    register_stage(Stage("dense", ("frames", "sparse"), ("uavid3d.build.sparse",), lambda r: {"fake": 1},
+                         _fake_dense_run), after="sparse")  # fmt: skip
+    try:
+        assert stage_names() == ["frames", "sfm", "georeg", "sparse", "dense", "publish"]
+        res = run_build(tiny_recipe, tmp_path / "w")
+        assert res.stages["dense"]["status"] == "built"
+        scene = read_scene(res.manifest.parent)
+        kinds = {f.frame_id: f.kind for f in scene.frames}
+        assert "dense" in kinds.values() and "sparse" in kinds.values()  # dense_every: 2
+        for f in scene.frames:
+            d = scene.load_depth(f.frame_id)
+            assert (np.all(d == 42.0) if f.kind == "dense" else d.max() != 42.0)
+    finally:
+        STAGES.pop("dense")
+    assert stage_names() == ["frames", "sfm", "georeg", "sparse", "publish"]

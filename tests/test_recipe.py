@@ -13,7 +13,14 @@ import yaml
 from test_build_support import REPO, TINY_RECIPE, tiny_world  # noqa: F401 (fixture)
 
 from uavid3d.build.pipeline import run_build
-from uavid3d.build.recipe import RecipeError, check_inputs, load_recipe, load_recipes, parse_recipe, require_inputs
+from uavid3d.build.recipe import (
+    RecipeError,
+    check_inputs,
+    load_recipe,
+    load_recipes,
+    parse_recipe,
+    require_inputs,
+)
 from uavid3d.errors import InputError
 
 MINIMAL = {

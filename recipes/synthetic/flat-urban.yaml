@@ -17,7 +17,10 @@ frames: {size: [512, 1024], source_fps: 2.0, kind: dense}
 # The synthetic camera is a calibrated pinhole with a 72 deg horizontal field of view:
 # fx = fy = 512 / tan(36 deg) at 512x1024; rescaled when the frames are rendered smaller.
 camera: {model: PINHOLE, params: [704.7075432812409, 704.7075432812409, 512.0, 256.0], size: [512, 1024]}
-sfm: {preset: oblique-global}
+# Global SfM (GLOMAP): the incremental mapper started from a planar pair on a straight forward
+# pass and bent the model by metres; 4096 affine SIFT features per 512x1024 frame keep the
+# matching to minutes on two cores.
+sfm: {preset: oblique-global, max_num_features: 4096, retrieval_images: 10}
 georef:
   preset: gcp-icp
   gcp: {file: gcp_list.txt, vertical_datum: DHHN2016}

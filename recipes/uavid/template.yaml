@@ -23,14 +23,15 @@ sequences:                         # filled in by the proposal; one entry per se
   #  - {name: seqM, video: videos/seqM.mp4, sample_fps: 5, kind: dense}   # full videos (4K)
 frames:
   size: [512, 1024]                # H x W of the published frames, as in the paper
-  source_fps: 30.0                 # UAVid videos; the labelled Images/ folders hold every 100th frame
-  sample_fps: 2.0                  # the paper: 2 fps (and 5 fps for some dense German frames)
+  source_fps: 30.0                 # frame rate of the videos (check your copy); Images/ folders hold
+                                   # every 100th frame, numbered by video frame
+  sample_fps: 2.0                  # the paper: 2 fps (and 5 fps for some dense German frames); on
+                                   # the clock: the frame nearest each tick, so Images/ keeps all 10
   kind: dense                      # German scenes: dense labels (dense stage); China: sparse
 # No `camera:` section: UAVid publishes no calibration, so SfM estimates a SIMPLE_RADIAL camera
 # and the sfm stage undistorts the frames (pycolmap) and rescales K to 512x1024.
 sfm:
   preset: oblique                  # affine SIFT, sequential matching + local vocabulary tree
-  max_image_size: 2048             # SIFT on 4K frames downscaled to 2048 px
   camera_mode: per_sequence        # zoom and focus may differ between flights
 georef:
   preset: gcp-icp

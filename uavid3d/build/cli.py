@@ -97,8 +97,9 @@ def register(subparsers) -> None:
                    "root with train/valid/test")  # fmt: skip
     q.add_argument("--out", metavar="DIR", default="recipes/proposed", help="where to write the recipes")
     q.add_argument("--template", metavar="RECIPE", help="recipe whose settings the proposed ones copy")
-    q.add_argument("--keyframes", type=int, default=4, help="keyframes per sequence (default 4)")
-    q.add_argument("--min-inliers", type=int, default=40, help="verified matches that link two sequences")
+    q.add_argument("--keyframes", type=int, default=6, help="keyframes per sequence (default 6)")
+    q.add_argument("--min-inliers", type=int, default=20,
+                   help="verified matches between two keyframes that link their sequences (default 20)")
     q.add_argument("--prefix", default="scene", help="scene id prefix (default 'scene')")
     q.add_argument("--overwrite", action="store_true", help="replace existing recipe files")
     q.set_defaults(func=_cmd_propose)

@@ -81,3 +81,20 @@ def compare_to_gt(built_dir: str | Path, gt_dir: str | Path, *, depth: bool = Tr
                             "frame_mean_abs_rel": float(np.mean(per_frame)),
                             "within_1pct": float(np.mean(r < 0.01)), "frames": len(per_frame)}  # fmt: skip
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m uavid3d.build.compare BUILT_SCENE GT_SCENE``: print the figures as JSON."""
+    import argparse
+    import json
+
+    p = argparse.ArgumentParser(prog="python -m uavid3d.build.compare", description=compare_to_gt.__doc__.split("\n\n")[0])
+    p.add_argument("built", help="a built scene folder, e.g. work/dataset/flat-urban-a")
+    p.add_argument("gt", help="its ground truth, e.g. data/synth/flat-urban/gt/flat-urban-a")
+    a = p.parse_args(argv)
+    print(json.dumps(compare_to_gt(a.built, a.gt), indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

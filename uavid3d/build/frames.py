@@ -121,19 +121,20 @@ def plan_frames(recipe: Recipe) -> list[dict]:
         idx, files, fps, _ = _source_frames(recipe, seq)
         step = recipe.seq_value(seq, "step")
         sfps = recipe.seq_value(seq, "sample_fps")
-        if step is None and sfps is not None:
-            if fps is None:
-                raise RecipeError(f"{recipe.name}: sequence {seq.name}: sample_fps needs source_fps")
-            step = max(1, int(round(fps / sfps)))
-        step = step or 1
+        if step is None and sfps is not None and fps is None:
+            raise RecipeError(f"{recipe.name}: sequence {seq.name}: sample_fps needs source_fps")
         picks = [k for k, i in enumerate(idx) if i >= seq.start and (seq.stop is None or i < seq.stop)]
-        if files is not None:
-            # Image folders: sample on the source frame number, so a folder holding every
-            # frame and one holding every 12th give the same frames for the same settings.
+        if step is not None:  # every step-th source frame (by frame number for image folders)
             base = idx[picks[0]] if picks else 0
-            picks = [k for k in picks if (idx[k] - base) % step == 0] if step > 1 else picks
-        else:
-            picks = picks[::step]
+            picks = [k for k in picks if (idx[k] - base) % step == 0]
+        elif sfps is not None and picks:
+            # On the clock: the frame nearest to every 1/sample_fps tick. A folder of every frame
+            # and one of every 100th (UAVid's labelled Images/) both give sensible samples.
+            t = np.array([idx[k] for k in picks], dtype=np.float64) / fps
+            ticks = np.arange(t[0], t[-1] + 0.5 / fps, 1.0 / sfps)
+            near = np.clip(np.searchsorted(t, ticks), 1, len(t) - 1)
+            near -= (ticks - t[near - 1]) < (t[near] - ticks)
+            picks = [picks[j] for j in np.unique(np.clip(near, 0, len(t) - 1))]
         mf = recipe.frames.max_frames
         if mf is not None and len(picks) > mf:
             picks = [picks[int(round(j))] for j in np.linspace(0, len(picks) - 1, mf)]
@@ -253,7 +254,7 @@ def video_task(src: str, indices: list[int], dsts: list[str], cam_json, out_hw, 
     """The sampled frames of one video, decoded in order (``grab`` for skipped frames)."""
     import cv2
 
-    todo = {i: d for i, d in zip(indices, dsts) if not Path(d).exists()}
+    todo = {i: d for i, d in zip(indices, dsts, strict=True) if not Path(d).exists()}
     if not todo:
         return 0
     cap = cv2.VideoCapture(src)

@@ -66,11 +66,13 @@ PRESETS = {
         "icp_voxels": [8.0, 4.0, 2.0, 1.0, 0.5, 0.25],
         "icp_max_corr_factor": 2.5,
         "icp_iterations": 40,
+        "icp_max_scale_change": 0.05,
         "refine_scale": True,
         "refine_dists_m": [2.0, 1.0, 0.5],
         "refine_sigma_lidar_m": 0.1,
         "refine_sigma_gcp_m": 0.05,
         "refine_voxel_m": 1.0,
+        "refine_max_scale_change": 0.02,
         "sor_neighbors": 20,
         "sor_std_ratio": 2.0,
         "min_track_length": 3,
@@ -316,7 +318,7 @@ def statistical_outlier_removal(pts: np.ndarray, neighbors: int = 20, std_ratio:
 
 
 def scaled_icp(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, *, voxels, max_corr_factor=2.5,
-               iterations=40, progress=None) -> tuple[np.ndarray, list[dict]]:  # fmt: skip
+               iterations=40, progress=None, with_scaling: bool = True) -> tuple[np.ndarray, list[dict]]:  # fmt: skip
     """Coarse-to-fine scaled ICP (open3d point-to-point with scaling) of ``src`` onto ``tgt`` from
     ``init`` (4x4 similarity). Returns the similarity and one report per level (voxel, max
     correspondence distance, fitness, inlier RMSE, scale)."""
@@ -331,7 +333,7 @@ def scaled_icp(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, *, voxels, ma
         t_d = tgt_pc.voxel_down_sample(v / 2) if v > 0.5 else tgt_pc
         dist = max_corr_factor * v
         res = reg.registration_icp(
-            s_d, t_d, dist, T, reg.TransformationEstimationPointToPoint(with_scaling=True),
+            s_d, t_d, dist, T, reg.TransformationEstimationPointToPoint(with_scaling=with_scaling),
             reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=iterations),
         )  # fmt: skip
         if res.fitness > 0:  # no correspondence at all leaves the estimate where it was
@@ -340,7 +342,7 @@ def scaled_icp(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, *, voxels, ma
             T = np.round(np.asarray(res.transformation), 9)
         levels.append({"voxel_m": v, "max_corr_m": dist, "fitness": round(float(res.fitness), 9),
                        "inlier_rmse_m": round(float(res.inlier_rmse), 9), "scale": sim3_from_matrix(T)[0],
-                       "kind": "scaled point-to-point (open3d)"})  # fmt: skip
+                       "kind": ("scaled" if with_scaling else "rigid") + " point-to-point (open3d)"})  # fmt: skip
         if progress:
             progress(levels[-1])
     return T, levels
@@ -500,18 +502,25 @@ def _gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, heig
     if len(src) < 3:
         return None, {**report, "error": f"only {len(src)} GCPs could be triangulated (3 needed)"}
     src, tgt = np.array(src), np.array(tgt)
-    ro = pycolmap.RANSACOptions()
-    ro.max_error = float(conf["gcp_ransac_m"])
-    ro.random_seed = 0
-    sim = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+    sim = None
+    # A rough model (small frames, short baselines) triangulates GCPs metres off: widen the
+    # RANSAC threshold step by step rather than give up.
+    for thr in (1.0, 3.0, 10.0):
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = float(conf["gcp_ransac_m"]) * thr
+        ro.random_seed = 0
+        sim = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+        if sim is not None and "tgt_from_src" in sim:
+            report["ransac_threshold_m"] = ro.max_error
+            break
     if sim is None or "tgt_from_src" not in sim:
         return None, {**report, "error": "estimate_sim3d_robust found no similarity (collinear GCPs?)"}
     M = _sim3_to_matrix(sim["tgt_from_src"])
     inl = np.asarray(sim["inlier_mask"], dtype=bool)
     report["inliers"] = int(inl.sum())
-    report["outliers"] = [n for n, ok in zip(names, inl) if not ok]
+    report["outliers"] = [n for n, ok in zip(names, inl, strict=True) if not ok]
     # Only the RANSAC inliers go on to the refinement.
-    report["_src"], report["_tgt"], report["_names"] = src[inl], tgt[inl], [n for n, ok in zip(names, inl) if ok]
+    report["_src"], report["_tgt"], report["_names"] = src[inl], tgt[inl], [n for n, ok in zip(names, inl, strict=True) if ok]
     return M, report
 
 
@@ -568,7 +577,7 @@ def _flightlog_init(recipe, conf, rec, frames_info, shift):
     src, tgt = np.array(src), np.array(tgt)
     sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
     degenerate = bool(sv[1] < 0.05 * sv[0])
-    report = {"frames": len(src), "degenerate_line": degenerate}
+    report = {"frames": len(src), "degenerate_line": degenerate, "_src": src, "_tgt": tgt}
     if not degenerate:
         ro = pycolmap.RANSACOptions()
         ro.max_error = float(conf["flightlog_ransac_m"])
@@ -676,8 +685,10 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwri
             M, init = _gcp_init(gcps, g.gcp, conf, rec, frames_info, sfm_info, shift, g.gcp.height_offset_m)
             gcp_pts = (init.pop("_src", None), init.pop("_tgt", None), init.pop("_names", None))
             report["init"] = {"method": "gcp", **init}
+        fl_pts = None
         if M is None and g.flightlog is not None:
             M, init2 = _flightlog_init(recipe, conf, rec, frames_info, shift)
+            fl_pts = (init2.pop("_src", None), init2.pop("_tgt", None))
             report["init"] = {"method": "flightlog", **init2, "gcp_attempt": report.get("init")}
         if M is None:
             from .common import BuildError
@@ -716,15 +727,33 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwri
                                max_corr_factor=conf["icp_max_corr_factor"], iterations=conf["icp_iterations"],
                                progress=lambda lv: say(f"ICP {lv['voxel_m']:g} m: fitness {lv['fitness']:.3f} "
                                                        f"rmse {lv['inlier_rmse_m']:.3f} scale {lv['scale']:.5f}"))  # fmt: skip
+        s_icp, s0 = sim3_from_matrix(T)[0], report["init"]["scale"]
+        if abs(s_icp / s0 - 1) > conf["icp_max_scale_change"]:
+            # Flat ground with little structure leaves the scale of point-to-point ICP free (it
+            # drifted by 40 % on a small synthetic scene): trust the start's scale instead.
+            say(f"scaled ICP moved the scale by {s_icp / s0 - 1:+.1%}; rigid ICP from the start instead")
+            T, lv2 = scaled_icp(xyz[keep][src_ok], L[stable], M, voxels=conf["icp_voxels"],
+                                max_corr_factor=conf["icp_max_corr_factor"], iterations=conf["icp_iterations"],
+                                with_scaling=False)  # fmt: skip
+            levels.append({"rejected": f"scaled ICP changed the scale by {s_icp / s0 - 1:+.2%}"})
+            levels += lv2
         tick()
         Ls = L[stable]
         gsrc, gtgt = (gcp_pts[0], gcp_pts[1]) if report["init"]["method"] == "gcp" else (None, None)
+        # Point-to-plane residuals alone shrink with the scale (a cloud collapsed onto one plane
+        # fits perfectly): the scale is refined only where GCPs hold it.
+        with_scale = bool(conf["refine_scale"]) and gsrc is not None and len(gsrc) >= 3
         M, ref = robust_refine(xyz[keep][src_ok], Ls, lidar_normals(Ls), T, gcp_src=gsrc, gcp_tgt=gtgt,
                                dists=conf["refine_dists_m"], sigma_lidar=conf["refine_sigma_lidar_m"],
                                sigma_gcp=conf["refine_sigma_gcp_m"], voxel=conf["refine_voxel_m"],
-                               scale=conf["refine_scale"])  # fmt: skip
+                               scale=with_scale)  # fmt: skip
+        ds = sim3_from_matrix(M)[0] / sim3_from_matrix(T)[0] - 1
+        if abs(ds) > conf["refine_max_scale_change"]:
+            ref["rejected"] = f"scale changed by {ds:+.2%}; kept the ICP result"
+            M = T
         levels.append(ref)
-        say(f"robust refinement ({ref['kind']}): scale {ref['scale']:.5f}")
+        say(f"robust refinement ({ref['kind']}, {ref['refines']}): scale {sim3_from_matrix(M)[0]:.5f}"
+            + (f" - {ref['rejected']}" if "rejected" in ref else ""))
         report["icp"] = {"levels": levels, "source_points": int(src_ok.sum()), "target_points": int(stable.sum()),
                          "stable_classes": lid.classes}  # fmt: skip
         tick()
@@ -737,8 +766,13 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwri
             r = _apply(M, gcp_pts[0]) - gcp_pts[1]
             report["residuals"]["gcp"] = {
                 "rmse_m": float(np.sqrt(np.mean(np.sum(r**2, 1)))),
-                "per_gcp": {n: [float(v) for v in e] for n, e in zip(gcp_pts[2], r)},
+                "per_gcp": {n: [float(v) for v in e] for n, e in zip(gcp_pts[2], r, strict=True)},
             }
+        if fl_pts is not None and fl_pts[0] is not None:
+            r = _apply(M, fl_pts[0]) - fl_pts[1]  # camera centres vs the logged GPS positions
+            report["residuals"]["flightlog"] = {
+                "horizontal_median_m": float(np.median(np.linalg.norm(r[:, :2], axis=1))),
+                "vertical_median_m": float(np.median(r[:, 2])), "frames": int(len(r))}  # fmt: skip
         # AGL: camera height over the LiDAR ground (class 2) below it.
         ground = L[C == 2] if np.any(C == 2) else L
         gtree = cKDTree(ground[:, :2])

@@ -29,7 +29,10 @@ checkpoint of that stage (1-based: each finished task or step), ``<stage>:start`
 runs, ``<stage>:commit`` when its outputs are complete but not yet moved, ``<stage>:record``
 after the move and before the record.
 
-New stages (the dense MVS stage of issue 6) register with :func:`register_stage`.
+New stages (the dense MVS stage of issue 6) register with :func:`register_stage`, e.g.
+``register_stage(Stage("dense", ("frames", "sfm", "georeg"), ...), after="sparse")``; the
+publish stage then depends on it and takes ``dense/depth/<frame_id>.npy`` (or
+``dense/depth/<sequence>/<frame_id>.npy``) for the frames the recipe marks dense.
 """
 
 from __future__ import annotations
@@ -79,6 +82,11 @@ class Stage:
     # several threads): recorded as present, not hashed, so they do not make later stages
     # look stale.
     volatile: tuple[str, ...] = ()
+    # Stages read when registered (publish reads dense labels once a dense stage exists).
+    optional_deps: tuple[str, ...] = ()
+
+    def inputs(self) -> tuple[str, ...]:
+        return self.deps + tuple(d for d in self.optional_deps if d in STAGES)
 
 
 STAGES: dict[str, Stage] = {}
@@ -272,7 +280,7 @@ class Build:
         return None, rec
 
 
-def _stage_run(build: Build, stage: Stage, key: dict, key_digest: str) -> dict:
+def _stage_run(build: Build, stage: Stage, key: dict, key_digest: str, *, fresh: bool = False) -> dict:
     final = build.dir(stage.name)
     # Same parent (one rename moves it), same name (the scene writer names its folder).
     partial = final.parent / ".partial" / final.name
@@ -281,8 +289,8 @@ def _stage_run(build: Build, stage: Stage, key: dict, key_digest: str) -> dict:
     with contextlib.suppress(FileNotFoundError):
         record_path.unlink()
     tag = partial / ".key"
-    if partial.exists() and not (tag.exists() and tag.read_text() == key_digest):
-        _rmtree(partial)  # left by a build with other inputs: not resumable
+    if partial.exists() and (fresh or not (tag.exists() and tag.read_text() == key_digest)):
+        _rmtree(partial)  # left by a build with other inputs (not resumable), or a forced rebuild
     resumed = partial.exists()
     partial.mkdir(parents=True, exist_ok=True)
     tag.write_text(key_digest)
@@ -349,10 +357,10 @@ def run_build(recipe: Recipe, workdir: str | Path, *, until: str | None = None, 
             for i, name in enumerate(names[: last + 1]):
                 stage = STAGES[name]
                 build._stage = name
-                missing = [d for d in stage.deps if d not in digests]
+                missing = [d for d in stage.inputs() if d not in digests]
                 if missing:
                     raise RuntimeError(f"stage {name} needs {missing} first")
-                key = build.key(stage, {d: digests[d] for d in stage.deps})
+                key = build.key(stage, {d: digests[d] for d in stage.inputs()})
                 kd = _digest(key)
                 reason, rec = (("forced", None) if i >= force_from else build.check(stage, kd))
                 if reason is None:
@@ -362,7 +370,7 @@ def run_build(recipe: Recipe, workdir: str | Path, *, until: str | None = None, 
                     if reason not in ("no record", "forced"):
                         build.log(f"rebuilding: {reason}")
                     t0 = time.perf_counter()
-                    rec = _stage_run(build, stage, key, kd)
+                    rec = _stage_run(build, stage, key, kd, fresh=reason == "forced")
                     result.stages[name] = {"status": "built", "seconds": round(time.perf_counter() - t0, 3),
                                            "reason": reason, "summary": rec.get("summary", {})}  # fmt: skip
                 digests[name] = rec["outputs_digest"]
@@ -514,4 +522,5 @@ register_stage(Stage("georeg", ("frames", "sfm"), ("uavid3d.build.georeg", "uavi
 register_stage(Stage("sparse", ("frames", "georeg"), ("uavid3d.build.sparse", "uavid3d.project", *_COMMON),
                      lambda r: dataclasses.asdict(r.sparse), _sparse_run))  # fmt: skip
 register_stage(Stage("publish", ("frames", "sfm", "georeg", "sparse"), ("uavid3d.build.publish", *_COMMON),
-                     _publish_params, _publish_run, lambda r: [], _publish_dir, _publish_index))  # fmt: skip
+                     _publish_params, _publish_run, lambda r: [], _publish_dir, _publish_index,
+                     optional_deps=("dense",)))  # fmt: skip

@@ -120,7 +120,7 @@ def _components(names: list[str], edges: list[tuple[str, str]]) -> list[list[str
     return sorted((sorted(g) for g in groups.values()), key=lambda g: g[0])
 
 
-def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int = 1024, min_inliers: int = 40,
+def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int = 1024, min_inliers: int = 20,
                    retrieval: int = 10, threads: int = 2, work: Path | None = None) -> dict[str, int]:  # fmt: skip
     """Best verified inlier count between keyframes of every pair of sequences that matched."""
     import pycolmap
@@ -146,6 +146,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
             eo = pycolmap.FeatureExtractionOptions()
             eo.num_threads = threads
             eo.sift.max_num_features = 4096
+            eo.sift.estimate_affine_shape = True  # other headings over the same place
             pycolmap.extract_features(str(db), str(img_dir), image_names=names, reader_options=ro,
                                       camera_mode=pycolmap.CameraMode.PER_FOLDER, extraction_options=eo,
                                       device=pycolmap.Device.cpu)  # fmt: skip
@@ -160,7 +161,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
             po.match_list_path = str(tmp / "pairs.txt")
             vo = pycolmap.TwoViewGeometryOptions()
             vo.ransac.random_seed = 0
-            vo.min_num_inliers = max(8, min_inliers // 2)
+            vo.min_num_inliers = max(8, min(15, min_inliers))
             pycolmap.match_image_pairs(str(db), matching_options=mo, pairing_options=po,
                                        verification_options=vo, device=pycolmap.Device.cpu)  # fmt: skip
         d = pycolmap.Database.open(str(db))
@@ -168,7 +169,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
             id_name = {im.image_id: im.name for im in d.read_all_images()}
             pair_ids, tvgs = d.read_two_view_geometries()
             links: dict[str, int] = {}
-            for pid, tvg in zip(pair_ids, tvgs):
+            for pid, tvg in zip(pair_ids, tvgs, strict=True):
                 a, b = pycolmap.pair_id_to_image_pair(int(pid))
                 sa, sb = sorted((seq_of[id_name[a]], seq_of[id_name[b]]))
                 if sa == sb:
@@ -215,7 +216,7 @@ def _retrieval_pairs(db: Path, vocab: Path, k: int) -> list[tuple[str, str]]:
         tmp_db.unlink()
 
 
-def propose(sequences_dir, out_dir, *, template=None, keyframes: int = 6, min_inliers: int = 40,
+def propose(sequences_dir, out_dir, *, template=None, keyframes: int = 6, min_inliers: int = 20,
             prefix: str = "scene", overwrite: bool = False, max_size: int = 1024, work=None) -> Proposal:  # fmt: skip
     """Group the sequences of ``sequences_dir`` into scenes and write ``out_dir/<scene>.yaml``."""
     sequences_dir = Path(sequences_dir).resolve()

@@ -31,7 +31,8 @@ __all__ = ["confs", "main", "publish_frame_task", "histograms"]
 
 confs = {"default": {"depth_format": "png16", "depth_scale": 64.0}}
 HIST_BINS = {
-    "coverage": np.linspace(0, 1, 21),
+    # Sparse maps cover a few % of a frame, dense ones most of it: fine bins low, coarse high.
+    "coverage": np.r_[np.arange(0, 0.2, 0.01), np.arange(0.2, 1.0001, 0.1)],
     "agl_m": np.arange(0, 205, 5.0),
     "min_m": np.arange(0, 310, 10.0),
     "median_m": np.arange(0, 310, 10.0),
@@ -73,7 +74,7 @@ def _plot(hist: dict, path: Path, title: str) -> None:
     labels = {"coverage": "coverage (fraction of pixels)", "agl_m": "AGL (m)", "min_m": "min depth (m)",
               "median_m": "median depth (m)", "max99_m": "max depth, top 1 % dropped (m)"}  # fmt: skip
     fig, axes = plt.subplots(1, len(hist), figsize=(4 * len(hist), 3.2), dpi=80)
-    for ax, (k, h) in zip(axes, hist.items()):
+    for ax, (k, h) in zip(axes, hist.items(), strict=True):
         b = np.array(h["bins"])
         ax.bar(b[:-1], h["counts"], width=np.diff(b), align="edge", color="#3b75af", edgecolor="white")
         ax.set_xlabel(labels[k])
@@ -115,12 +116,10 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
     H, W = frames_info["size"]
     img_root = Path(sfm_dir if sfm["image_dir"] == "sfm" else frames_dir) / "images"
 
-    def rel(p):  # inputs as the recipe names them: no absolute paths in published files
-        return str(p)
-
     g = recipe.georef
     sources = {
-        "sequences": {s.name: rel(s.images or s.video) for s in recipe.sequences},
+        # inputs as the recipe names them (relative): no absolute paths in published files
+        "sequences": {s.name: s.images or s.video for s in recipe.sequences},
         "lidar": None if g.lidar is None else {"files": g.lidar.files, "vertical_datum": g.lidar.vertical_datum or recipe.location.vertical_datum, "classes": g.lidar.classes},
         "gcp": None if g.gcp is None else {"file": g.gcp.file},
         "flightlog": None if g.flightlog is None else {"files": g.flightlog.files, "crs": g.flightlog.crs},
@@ -133,7 +132,7 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
         vertical_datum=recipe.location.vertical_datum, depth_range=tuple(recipe.depth_range),
         image_size=(H, W), depth_format=conf["depth_format"], depth_scale=float(conf["depth_scale"]),
         sources=sources,
-        extra={"protocol_version": PROTOCOL_VERSION, "sim3": geo.get("sim3"), "labels": "sfm-sparse"},
+        extra={"protocol_version": PROTOCOL_VERSION, "sim3": geo.get("sim3")},
     )  # fmt: skip
     staging_root = out.parent
     writer = SceneWriter(staging_root, meta)
@@ -150,8 +149,14 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
         n_dense_req += f["kind"] == "dense"
         dpath = None
         kind = "sparse"
-        if dense_dir is not None and f["kind"] == "dense" and (Path(dense_dir) / "depth" / f"{f['frame_id']}.npy").exists():
-            dpath, kind = Path(dense_dir) / "depth" / f"{f['frame_id']}.npy", "dense"
+        if dense_dir is not None and f["kind"] == "dense":
+            # depth/<frame_id>.npy, or depth/<image name without extension>.npy (the MVS
+            # workspace's naming: depth/<sequence>/<frame_id>.npy)
+            for cand in (Path(dense_dir) / "depth" / f"{f['frame_id']}.npy",
+                         Path(dense_dir) / "depth" / Path(iname).with_suffix(".npy")):  # fmt: skip
+                if cand.exists():
+                    dpath, kind = cand, "dense"
+                    break
         dpath = dpath or Path(sparse_dir) / "depth" / f"{f['frame_id']}.npy"
         agl = (geo.get("agl_m") or {}).get(iname)
         records.append(FrameRecord(f["frame_id"], f["sequence"], f["index"], kind,
@@ -161,6 +166,9 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
         st = sparse["frames"].get(f["frame_id"], {})
         rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl,
                      **{k: st.get(k) for k in ("pixels", "coverage", "min_m", "median_m", "max_m", "max99_m")}})  # fmt: skip
+    n_dense = sum(r.kind == "dense" for r in records)
+    meta.extra["labels"] = {"dense": n_dense, "sparse": len(records) - n_dense,
+                            "sparse_from": "SfM points, occlusion-aware projection"}  # fmt: skip
     done = (lambda i, r: checkpoint()) if checkpoint else None
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)

@@ -17,7 +17,8 @@ Steps (each one a per-scene task on the executor; a resumed build skips finished
 4. **undistort** (self-calibrated cameras only): ``undistort_images``, then resize to the
    output size with K and the keypoints scaled, so the model is PINHOLE at ``frames.size``.
 
-Outputs: ``model/`` (COLMAP binary, local SfM frame, PINHOLE at the output size),
+Outputs: ``model/`` (COLMAP binary, local SfM frame, PINHOLE at the output size;
+``model_distorted/`` holds the self-calibrated one before undistortion),
 ``database.db``, ``images/`` (only when undistorted here; otherwise the frames stage's images
 are the model's), ``sfm.json``. COLMAP's log goes to the build's ``logs/`` folder.
 
@@ -204,7 +205,8 @@ def _match_task(db_path: str, pairs_path: str, vocab_path: str | None, conf: dic
     return int(n)
 
 
-def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_intrinsics: bool, log: str) -> dict:
+def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_intrinsics: bool, log: str,
+              keep_as: str = "model") -> dict:  # fmt: skip
     import pycolmap
 
     shutil.rmtree(models_dir, ignore_errors=True)
@@ -238,7 +240,7 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
     # Largest model first; ties by id, so the choice is deterministic.
     order = sorted(recs, key=lambda k: (-recs[k].num_reg_images(), k))
     best = order[0]
-    keep = Path(models_dir).parent / "model"
+    keep = Path(models_dir).parent / keep_as
     shutil.rmtree(keep, ignore_errors=True)
     keep.mkdir()
     recs[best].write_binary(str(keep))
@@ -248,8 +250,9 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
 
 
 def _undistort_task(model_dir: str, image_dir: str, out_dir: str, out_hw, log: str) -> dict:
-    """Undistort the kept model and its images with COLMAP, then resize to the output size
-    (K and keypoints scaled by the same factors)."""
+    """Undistort the kept model (``model_dir``, self-calibrated) and its images with COLMAP,
+    resize to the output size (K and keypoints scaled by the same factors) and write
+    ``out_dir/model`` and ``out_dir/images``. Reruns from scratch: its input is never touched."""
     import cv2
     import pycolmap
 
@@ -261,25 +264,24 @@ def _undistort_task(model_dir: str, image_dir: str, out_dir: str, out_hw, log: s
         pycolmap.undistort_images(str(tmp), model_dir, image_dir, output_type="COLMAP", num_threads=1)
     rec = pycolmap.Reconstruction(str(tmp / "sparse"))
     H, W = out_hw
-    distorted = {}
     src = pycolmap.Reconstruction(model_dir)
-    for cid, cam in src.cameras.items():
-        distorted[int(cid)] = {"model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
-                               "params": [float(p) for p in cam.params]}  # fmt: skip
+    distorted = {int(cid): {"model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
+                            "params": [float(p) for p in cam.params]} for cid, cam in src.cameras.items()}  # fmt: skip
     scale = {}
     for cid, cam in rec.cameras.items():
         scale[cid] = (W / cam.width, H / cam.height)
         cam.rescale(W, H)  # pycolmap scales focal lengths and principal point
-    for iid, im in rec.images.items():
+    for im in rec.images.values():
         sx, sy = scale[im.camera_id]
         for p in im.points2D:
             p.xy = np.array([p.xy[0] * sx, p.xy[1] * sy])
         img = cv2.imread(str(tmp / "images" / im.name), cv2.IMREAD_COLOR)
         img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
         _write_png(Path(out_dir) / "images" / im.name, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), 3)
-    shutil.rmtree(Path(model_dir))
-    Path(model_dir).mkdir()
-    rec.write_binary(model_dir)
+    final = Path(out_dir) / "model"
+    shutil.rmtree(final, ignore_errors=True)
+    final.mkdir()
+    rec.write_binary(str(final))
     shutil.rmtree(tmp)
     return {"distorted_cameras": distorted}
 
@@ -347,8 +349,9 @@ def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, ex
         mark("match")
     tick()
     if not step("map"):
-        refine = not calibrated
-        report = executor.run(_map_task, db, image_dir, str(out / "_models"), conf, refine, log)
+        # Self-calibrated models are undistorted afterwards: keep the raw one beside.
+        report = executor.run(_map_task, db, image_dir, str(out / "_models"), conf, not calibrated, log,
+                              "model" if calibrated else "model_distorted")  # fmt: skip
         atomic_write_json(out / "models.json", report)
         mark("map")
     tick()
@@ -357,7 +360,7 @@ def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, ex
     if not calibrated:
         if not step("undistort"):
             H, W = info["size"]
-            res = executor.run(_undistort_task, str(out / "model"), image_dir, str(out), (H, W), log)
+            res = executor.run(_undistort_task, str(out / "model_distorted"), image_dir, str(out), (H, W), log)
             atomic_write_json(out / "distorted_cameras.json", res)
             mark("undistort")
         distorted = json.loads((out / "distorted_cameras.json").read_text())["distorted_cameras"]

@@ -111,7 +111,7 @@ def main(conf: dict, frames_dir: Path, georeg_dir: Path, out: Path, overwrite: b
     (out / "depth").mkdir(parents=True, exist_ok=True)
     done = (lambda i, r: checkpoint()) if checkpoint else None
     stats = executor.run_all(project_frame_task, tasks, desc="sparse depth", on_done=done)
-    summary = {"conf": conf, "points": int(len(ids)), "frames": dict(zip(fids, stats))}
+    summary = {"conf": conf, "points": int(len(ids)), "frames": dict(zip(fids, stats, strict=True))}
     atomic_write_json(out / "sparse.json", summary)
     return out / "sparse.json"
 
