@@ -41,8 +41,11 @@ HIST_BINS = {
 
 
 def publish_frame_task(rgb_src: str, depth_src: str, scene_dir: str, frame_id: str, depth_format: str,
-                       depth_scale: float) -> str:  # fmt: skip
-    """Copy one frame's RGB (already an 8-bit PNG) and encode its depth into the scene."""
+                       depth_scale: float) -> dict:  # fmt: skip
+    """Copy one frame's RGB (already an 8-bit PNG) and encode its depth into the scene;
+    returns the coverage and depth figures of the published label."""
+    from .sparse import depth_stats
+
     d = Path(scene_dir)
     with open(rgb_src, "rb") as f:
         atomic_write_bytes(d / "rgb" / f"{frame_id}.png", f.read())
@@ -52,7 +55,7 @@ def publish_frame_task(rgb_src: str, depth_src: str, scene_dir: str, frame_id: s
         (d / "depth" / f".{frame_id}.tmp").replace(d / "depth" / f"{frame_id}.npy")
     else:
         atomic_write_bytes(d / "depth" / f"{frame_id}.png", encode_depth_png(depth, depth_scale))
-    return frame_id
+    return depth_stats(depth)
 
 
 def histograms(rows: list[dict]) -> dict:
@@ -163,16 +166,15 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
                                    from_pycolmap(rec.cameras[im.camera_id]), pose_from_pycolmap(im.cam_from_world()),
                                    float("nan") if agl is None else float(agl)))  # fmt: skip
         tasks.append((str(img_root / iname), str(dpath), str(out), f["frame_id"], conf["depth_format"], float(conf["depth_scale"])))
-        st = sparse["frames"].get(f["frame_id"], {})
-        rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl,
-                     **{k: st.get(k) for k in ("pixels", "coverage", "min_m", "median_m", "max_m", "max99_m")}})  # fmt: skip
+        rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl})
     n_dense = sum(r.kind == "dense" for r in records)
     meta.extra["labels"] = {"dense": n_dense, "sparse": len(records) - n_dense,
                             "sparse_from": "SfM points, occlusion-aware projection"}  # fmt: skip
     done = (lambda i, r: checkpoint()) if checkpoint else None
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
-    executor.run_all(publish_frame_task, tasks, desc="publish", on_done=done)
+    for row, st in zip(rows, executor.run_all(publish_frame_task, tasks, desc="publish", on_done=done), strict=True):
+        row.update(st)
     for r in records:
         writer.add_frame(r, None, None)
     for name in ("cameras.bin", "images.bin", "points3D.bin"):

@@ -29,6 +29,15 @@ A recipe says what a scene is made of and how to build it::
     depth_range: [30, 150]
     gdem: {files: [gdem/*.tif], vertical_datum: ellipsoidal}
 
+A file may hold several scenes that share everything but their id and sequences (the
+synthetic presets: one scene per flight area)::
+
+    location: {...}
+    georef: {...}
+    scenes:
+      - {scene: flat-urban-a, sequences: [{name: seq1, images: ...}, {name: seq2, images: ...}]}
+      - {scene: flat-urban-b, sequences: [{name: seq3, images: ...}]}
+
 Paths inside a recipe are relative to the inputs folder (``--inputs``, default the recipe's
 ``inputs:`` entry, itself relative to the recipe file). :func:`load_recipe` validates the
 structure; :func:`check_inputs` opens the inputs (folders, image headers, LAS headers, the GCP
