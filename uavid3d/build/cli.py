@@ -4,7 +4,6 @@ library, print. Register with ``register(subparsers)`` (module ``uavid3d.build.c
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 
@@ -106,21 +105,10 @@ def register(subparsers) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Standalone entry point with the exit codes of :mod:`uavid3d.cli`."""
-    from ..cli import EXIT_INTERRUPTED, EXIT_USAGE
-    from ..errors import InputError
+    """Standalone entry point: the same parser and exit codes as ``uavid3d`` itself."""
+    from ..cli import main as uavid3d_main
 
-    parser = argparse.ArgumentParser(prog="uavid3d")
-    register(parser.add_subparsers(dest="command", metavar="COMMAND", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("interrupted", file=sys.stderr)
-        return EXIT_INTERRUPTED
-    except InputError as e:
-        print(f"uavid3d {args.command}: error: {e}", file=sys.stderr)
-        return EXIT_USAGE
+    return uavid3d_main(argv)
 
 
 if __name__ == "__main__":
