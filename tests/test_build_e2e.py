@@ -7,6 +7,8 @@ builder's notes), not here."""
 
 from __future__ import annotations
 
+import json
+
 import cv2
 import numpy as np
 import pytest
@@ -75,6 +77,30 @@ def test_small_world_built_from_raw_inputs_is_near_its_ground_truth(small_world,
     assert c["registered_fraction"] == 1.0
     assert c["centre_error_m"]["median"] < 3.0 and c["scale"]["scale_error"] < 0.03, c
     assert c["rotation_error_deg"]["median"] < 3.0 and c["depth"]["pixel_median_abs_rel"] < 0.06, c
+
+
+@pytest.mark.slow
+def test_small_world_dense_labels_match_ground_truth(small_world, tmp_path):
+    """The dense stage through the builder on SfM poses aligned to the LiDAR: dense frames get
+    MVS labels close to the exact depth and far denser than the sparse ones; the QA report
+    holds the roof check. (Full size, flat-urban / hilly-mixed: AbsRel ~0.005, coverage ~85 %,
+    measured with ``python -m uavid3d.build.compare``; here 192x384 frames, so looser.)"""
+    recipe = next(r for r in load_recipes(TINY_RECIPE, inputs=small_world) if r.scene == "tiny-a")
+    recipe.frames.size = [192, 384]
+    res = run_build(recipe, tmp_path / "w")
+    c = compare_to_gt(res.manifest.parent, small_world / "gt" / "tiny-a")
+    from uavid3d.store import read_scene
+
+    scene = read_scene(res.manifest.parent)
+    d = c["dense"]
+    assert d["frames"] == sum(f.kind == "dense" for f in scene.frames) >= 4, c
+    assert d["abs_rel"] < 0.03 and d["coverage"] > 0.4, c
+    cov = {k: np.mean([(scene.load_depth(f.frame_id) > 0).mean() for f in scene.frames if f.kind == k])
+           for k in ("dense", "sparse")}  # fmt: skip
+    assert cov["dense"] > 10 * cov["sparse"], cov
+    qa = json.loads((res.manifest.parent / "qa" / "report.json").read_text())
+    roof = qa["dense"]["lidar_roof_check"]["point_to_surface"]
+    assert roof["n"] > 100 and roof["median"] < 0.6, roof
 
 
 @pytest.mark.slow

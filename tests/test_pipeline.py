@@ -96,7 +96,8 @@ def test_until_and_rerun_from(tiny_recipe, tiny_reference, tmp_path):  # noqa: F
     assert not (wd / "dataset" / "tiny-a").exists()
     res = run_build(tiny_recipe, wd, rerun_from="sparse")
     st = {k: v["status"] for k, v in res.stages.items()}
-    assert st == {"frames": "cached", "sfm": "cached", "georeg": "built", "sparse": "built", "publish": "built"}
+    assert st == {"frames": "cached", "sfm": "cached", "georeg": "built", "sparse": "built", "dense": "built",
+                  "publish": "built"}  # fmt: skip
     res = run_build(tiny_recipe, wd, rerun_from="sparse")
     assert res.stages["georeg"]["status"] == "cached" and res.stages["sparse"]["status"] == "built"
     assert differing(manifest(wd), tiny_reference[1]) == []
@@ -129,10 +130,14 @@ def test_killed_builds_resume_to_the_same_manifest(tiny_world, tiny_reference, t
     final MANIFEST equals the uninterrupted build's, and nothing partial is ever published."""
     wd = tmp_path / "w"
     base = ["build", TINY_RECIPE, "--inputs", tiny_world, "--workdir", wd, "--scene", "tiny-a"]
-    for point in ("frames:3", "sfm:2", "georeg:commit", "sparse:record", "publish:4", "publish:commit"):
+    for point in ("frames:3", "sfm:2", "georeg:commit", "sparse:record", "dense:1", "dense:commit", "publish:4",
+                  "publish:commit"):  # fmt: skip
         r = run_cli(*base, env_extra={"UAVID3D_KILL_AT": point})
         assert r.returncode == -9, (point, r.stderr[-2000:])
-        assert f"killing the build at {point}" in r.stderr
+        # (inside COLMAP calls fd 2 goes to the build's colmap.log)
+        colmap_log = wd / "build" / "tiny-a" / "logs" / "colmap.log"
+        said = r.stderr + (colmap_log.read_text() if colmap_log.exists() else "")
+        assert f"killing the build at {point}" in said
         scene = wd / "dataset" / "tiny-a"
         assert not scene.exists() or (scene / "MANIFEST.json").exists()
     r = run_cli(*base)
@@ -168,36 +173,44 @@ def test_dask_scheduler_address_and_process_pool(tiny_recipe, tiny_reference, tm
     assert differing(manifest(tmp_path / "proc"), tiny_reference[1]) == []
 
 
-def _fake_dense_run(build, out):
-    """A stand-in dense stage: a constant 42 m label for the frames the recipe marks dense."""
-    import numpy as np
+def test_dense_stage_feeds_publish(tiny_reference):  # noqa: F811
+    """The real dense stage (CPU plane sweep) runs between sparse and publish; frames of kind
+    dense carry its labels, the others the sparse ones; the QA report names the back-end and
+    holds the LiDAR roof check."""
+    from uavid3d.mvs.stage import cuda_available
+    from uavid3d.store import decode_depth_png, encode_depth_png
 
-    frames = json.loads((build.dir("frames") / "frames.json").read_text())["frames"]
-    (out / "depth").mkdir(parents=True, exist_ok=True)
-    H, W = build.recipe.frames.size
-    n = 0
-    for f in frames:
-        if f["kind"] == "dense":
-            np.save(out / "depth" / f"{f['frame_id']}.npy", np.full((H, W), 42.0, np.float32))
-            n += 1
-    return {"frames": n}
+    wd, _ = tiny_reference
+    assert stage_names() == ["frames", "sfm", "georeg", "sparse", "dense", "publish"]
+    scene = read_scene(wd / "dataset" / "tiny-a")
+    kinds = {f.frame_id: f.kind for f in scene.frames}
+    assert sorted(set(kinds.values())) == ["dense", "sparse"]  # dense_every: 2
+    build = wd / "build" / "tiny-a"
+    qa = json.loads((scene.dir / "qa" / "report.json").read_text())
+    assert qa["dense"]["backend"] == ("cuda-patchmatch" if cuda_available() else "cpu-planesweep")
+    assert qa["dense"]["frames"] == sum(k == "dense" for k in kinds.values())
+    roof = qa["dense"]["lidar_roof_check"]["point_to_surface"]
+    assert roof["n"] > 0 and roof["median"] is not None
+    assert scene.meta.extra["labels"]["dense"] == qa["dense"]["frames"]
+    for f in scene.frames:
+        seq = f.frame_id.rsplit("_", 1)[0]
+        src = build / ("dense" if f.kind == "dense" else "sparse") / "depth"
+        src = src / seq / f"{f.frame_id}.npy" if f.kind == "dense" else src / f"{f.frame_id}.npy"
+        want = np.load(src)
+        got = scene.load_depth(f.frame_id)
+        # the published PNG holds the label rounded to 1/64 m
+        assert np.array_equal(got, decode_depth_png(encode_depth_png(want, 64.0), 64.0))
+        if f.kind == "dense":
+            assert (got > 0).mean() > 3 * max(1e-9, (np.load(build / "sparse" / "depth" / f"{f.frame_id}.npy") > 0).mean())
 
 
-def test_a_registered_dense_stage_feeds_publish(tiny_recipe, tmp_path):  # noqa: F811
-    from uavid3d.build.pipeline import STAGES, Stage, register_stage
+def test_dense_preset_none_keeps_sparse_labels(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+    import copy
 
-    register_stage(Stage("dense", ("frames", "sparse"), ("uavid3d.build.sparse",), lambda r: {"fake": 1},
-                         _fake_dense_run), after="sparse")  # fmt: skip
-    try:
-        assert stage_names() == ["frames", "sfm", "georeg", "sparse", "dense", "publish"]
-        res = run_build(tiny_recipe, tmp_path / "w")
-        assert res.stages["dense"]["status"] == "built"
-        scene = read_scene(res.manifest.parent)
-        kinds = {f.frame_id: f.kind for f in scene.frames}
-        assert "dense" in kinds.values() and "sparse" in kinds.values()  # dense_every: 2
-        for f in scene.frames:
-            d = scene.load_depth(f.frame_id)
-            assert (np.all(d == 42.0) if f.kind == "dense" else d.max() != 42.0)
-    finally:
-        STAGES.pop("dense")
-    assert stage_names() == ["frames", "sfm", "georeg", "sparse", "publish"]
+    r = copy.deepcopy(tiny_recipe)
+    r.dense.preset = "none"
+    res = run_build(r, tmp_path / "w")
+    assert res.stages["dense"]["summary"]["backend"] is None
+    scene = read_scene(res.manifest.parent)
+    assert {f.kind for f in scene.frames} == {"sparse"}
+    assert json.loads((scene.dir / "qa" / "report.json").read_text())["dense"] is None

@@ -25,13 +25,18 @@ from pathlib import Path
 
 from .errors import InputError
 
-__all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "register"]
+__all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FRAMES", "DEMO_SIZE", "register"]
 
 DEMO_PRESETS = ("flat-urban", "hilly-mixed", "flat-shallow", "hilly-lake")
 QUICK_PRESETS = ("tiny",)
 DEMO_MODELS = ("da-like", "ssl-like")
 DEMO_METHODS = ("reference-lsq", "fixed", "camera-height", "tandepth", "tandepth-robust")
 CALIBRATION_PRESET = "flat-urban"
+# The demo's world: the presets' flights cut to 16 frames per sequence at 256x512 (the presets'
+# defaults, 30 frames at 512x1024, take ~25 min per preset here); `uavid3d synth` and
+# `uavid3d build` make the full-size scenes.
+DEMO_FRAMES = 16
+DEMO_SIZE = (256, 512)
 
 
 def recipes_dir() -> Path:
@@ -46,62 +51,112 @@ def _log(msg: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = None,
-             presets=None, workers: int | None = None) -> Path:  # fmt: skip
-    """Run the demo into ``out``; returns the path of the HTML report."""
-    from .bench import leaderboard
+def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size) -> dict:
+    """One preset: synthesize it (unless done) and build its scenes; runs in a worker process."""
     from .build.pipeline import run_build
     from .build.recipe import load_recipes
-    from .calibrate import calibrate
-    from .evaluate import evaluate
     from .synth import generate
 
-    out = Path(out)
+    raw = out / "raw" / p
+    timings: dict[str, float] = {}
+    if not (raw / "world.json").exists():
+        _log(f"synthesizing {p}")
+        t0 = time.perf_counter()
+        generate(p, raw, seed=seed, frames=frames, size=size, progress=False)
+        timings[f"synth {p}"] = round(time.perf_counter() - t0, 1)
+    datasets, stages = [], {}
+    for recipe in load_recipes(recipes_dir() / f"{p}.yaml", inputs=raw):
+        if size is not None:
+            recipe.frames.size = [int(size[0]), int(size[1])]  # the camera spec rescales with it
+        _log(f"building {recipe.scene}")
+        t0 = time.perf_counter()
+        res = run_build(recipe, out / "build" / recipe.scene)
+        timings[f"build {recipe.scene}"] = round(time.perf_counter() - t0, 1)
+        datasets.append(str(res.dataset / res.scene))
+        stages[res.scene] = res.stages
+    return {"preset": p, "datasets": datasets, "stages": stages, "timings": timings}
+
+
+def _evaluate_scene(scene_dir: str, raw: str, out: str, calibrations: dict[str, str]) -> dict:
+    """Every demo method on both models' predictions for one built scene (one worker task:
+    the two models share the scene's GDEM tile cache, so they run one after the other)."""
+    from .evaluate import evaluate
+
+    timings, dirs = {}, {}
+    scene = Path(scene_dir).name
+    for model in DEMO_MODELS:
+        dst = Path(out) / "eval" / model / scene
+        _log(f"evaluating {model} on {scene}")
+        t0 = time.perf_counter()
+        evaluate(scene_dir, Path(raw) / "predictions" / model, list(DEMO_METHODS), dst,
+                 calibration=calibrations[model], gdem_cache=Path(out) / "gdem-cache" / scene)  # fmt: skip
+        timings[f"evaluate {model} {scene}"] = round(time.perf_counter() - t0, 1)
+        dirs[model] = str(dst)
+    return {"scene": scene, "dirs": dirs, "timings": timings}
+
+
+def _pool(n: int):
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    # spawn: the workers start without the parent's native threads (open3d, COLMAP, OpenBLAS)
+    return ProcessPoolExecutor(max(1, n), mp_context=mp.get_context("spawn"))
+
+
+def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = None, size=None,
+             presets=None, workers: int | None = None) -> Path:  # fmt: skip
+    """Run the demo into ``out``; returns the path of the HTML report.
+
+    The presets are synthesized at ``size`` with ``frames`` per sequence (defaults
+    :data:`DEMO_SIZE` and :data:`DEMO_FRAMES`, so that the whole demo fits in 15 minutes on two
+    cores; ``--quick``: the tiny preset at its own size) and built, then evaluated, with one
+    worker process per preset or scene (``workers``, default the number of cores)."""
+    import os
+
+    from .bench import leaderboard
+    from .calibrate import calibrate
+
+    out = Path(out).resolve()
     presets = tuple(presets or (QUICK_PRESETS if quick else DEMO_PRESETS))
+    if not quick:  # --quick keeps the tiny preset's own frames and size
+        frames = DEMO_FRAMES if frames is None else frames
+        size = DEMO_SIZE if size is None else size
+    n_workers = workers or os.cpu_count() or 1
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
 
-    def timed(name, fn):
-        t0 = time.perf_counter()
-        r = fn()
-        timings[name] = round(time.perf_counter() - t0, 1)
-        return r
-
-    # 1. the synthetic world
-    raw = {}
-    for p in presets:
-        raw[p] = out / "raw" / p
-        if not (raw[p] / "world.json").exists():
-            _log(f"synthesizing {p}")
-            timed(f"synth {p}", lambda p=p: generate(p, raw[p], seed=seed, frames=frames))
-
-    # 2. the builder, from the raw inputs only
+    # 1-2. the synthetic world and the builder (from the raw inputs only), a preset per worker
+    raw = {p: out / "raw" / p for p in presets}
     datasets: dict[str, list[Path]] = {}
     build_info: dict[str, dict] = {}
-    for p in presets:
-        for recipe in load_recipes(recipes_dir() / f"{p}.yaml", inputs=raw[p]):
-            _log(f"building {recipe.scene}")
-            res = timed(f"build {recipe.scene}",
-                        lambda r=recipe, p=p: run_build(r, out / "build" / r.scene, workers=workers))  # fmt: skip
-            datasets.setdefault(p, []).append(res.dataset / res.scene)
-            build_info[res.scene] = res.stages
+    t0 = time.perf_counter()
+    with _pool(min(n_workers, len(presets))) as pool:
+        futs = [pool.submit(_synth_and_build, p, out, seed, frames, size) for p in presets]
+        for f in futs:
+            r = f.result()
+            datasets[r["preset"]] = [Path(d) for d in r["datasets"]]
+            build_info.update(r["stages"])
+            timings.update(r["timings"])
+    timings["synth + build (parallel)"] = round(time.perf_counter() - t0, 1)
 
-    # 3. calibration and evaluation
+    # 3. calibration (fixed scaling, on flat-urban like the paper's Germany val) and evaluation
     cal_preset = CALIBRATION_PRESET if CALIBRATION_PRESET in presets else presets[0]
-    results: dict[str, dict[str, Path]] = {}
+    cals = {}
     for model in DEMO_MODELS:
         cal = out / "calibration" / f"{model}.json"
         if not cal.exists():
             _log(f"calibrating fixed scaling of {model} on {cal_preset}")
             calibrate(datasets[cal_preset][0], raw[cal_preset] / "predictions" / model, cal)
-        for p in presets:
-            for scene_dir in datasets[p]:
-                dst = out / "eval" / model / scene_dir.name
-                _log(f"evaluating {model} on {scene_dir.name}")
-                timed(f"evaluate {model} {scene_dir.name}", lambda s=scene_dir, d=dst: evaluate(
-                    s, raw[p] / "predictions" / model, list(DEMO_METHODS), d, calibration=cal,
-                    gdem_cache=out / "gdem-cache"))  # fmt: skip
-                results.setdefault(model, {})[scene_dir.name] = dst
+        cals[model] = str(cal)
+    results: dict[str, dict[str, Path]] = {m: {} for m in DEMO_MODELS}
+    jobs = [(str(s), str(raw[p]), str(out), cals) for p in presets for s in datasets[p]]
+    t0 = time.perf_counter()
+    with _pool(min(n_workers, len(jobs))) as pool:
+        for r in pool.map(_evaluate_scene, *zip(*jobs, strict=True)):
+            for model, d in r["dirs"].items():
+                results[model][r["scene"]] = Path(d)
+            timings.update(r["timings"])
+    timings["evaluate (parallel)"] = round(time.perf_counter() - t0, 1)
 
     # 4. leaderboard and report
     lb = out / "leaderboard"
@@ -168,8 +223,22 @@ def register(sub) -> None:
     p.add_argument("--out", default="demo-out", help="output folder (default demo-out)")
     p.add_argument("--quick", action="store_true", help="the tiny preset only (minutes)")
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic world")
-    p.add_argument("--frames", type=int, default=None, help="frames per sequence (preset default)")
+    p.add_argument("--frames", type=int, default=None,
+                   help=f"frames per sequence (default {DEMO_FRAMES}; --quick: the preset's)")
+    p.add_argument("--size", type=_size, default=None, metavar="HxW",
+                   help=f"frame size (default {DEMO_SIZE[0]}x{DEMO_SIZE[1]}; --quick: the preset's)")
     p.add_argument("--presets", nargs="+", default=None, help=f"presets (default {' '.join(DEMO_PRESETS)})")
-    p.add_argument("--workers", type=int, default=None, help="worker processes (default: cores)")
-    p.set_defaults(func=lambda a: (run_demo(a.out, quick=a.quick, seed=a.seed, frames=a.frames,
+    p.add_argument("--workers", type=int, default=None,
+                   help="worker processes, one preset or scene each (default: the number of cores)")
+    p.set_defaults(func=lambda a: (run_demo(a.out, quick=a.quick, seed=a.seed, frames=a.frames, size=a.size,
                                              presets=a.presets, workers=a.workers), 0)[1])  # fmt: skip
+
+
+def _size(text: str) -> tuple[int, int]:
+    import argparse
+
+    try:
+        h, w = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must be HxW, e.g. 256x512, got {text!r}") from None
+    return h, w

@@ -48,6 +48,9 @@ georef:
     vertical_datum: DHHN2016
     classes: [2, 6]                # ground and roofs: stable over the ~4 years to the video
 sparse: {min_track_length: 3, max_reproj_error: 1.5}
+# Multi-view stereo for the frames of kind dense: auto = COLMAP PatchMatch where pycolmap has
+# CUDA (the cuda extra), else the CPU plane sweep; none = sparse labels only.
+dense: {preset: auto}
 masks: null                        # e.g. "masks/{sequence}" for horizon masks (0 = masked)
 depth_range: [30.0, 150.0]
 gdem: {files: ["gdem/*.tif"], vertical_datum: ellipsoidal}    # TanDEM-X 30 m EDEM tiles

@@ -27,7 +27,11 @@ def compare_to_gt(built_dir: str | Path, gt_dir: str | Path, *, depth: bool = Tr
     * ``rotation_error_deg``: max and median angle between built and GT camera rotations;
     * ``depth``: at the pixels the built depth labels, |D - D*| / D* against GT: the median over
       all labelled pixels, the median and mean over frames of the per-frame mean AbsRel, and
-      the fraction of pixels within 1 %.
+      the fraction of pixels within 1 %;
+    * ``dense``: for the frames published with dense labels, the dense-label figures of
+      :func:`uavid3d.mvs.qa.depth_vs_gt` inside the scene's depth range (coverage = labelled /
+      GT pixels in range; AbsRel and the other metrics on the labelled ones), mean and worst
+      frame.
     """
     b, g = read_scene(built_dir), read_scene(gt_dir)
     shift = np.asarray(b.meta.global_shift) - np.asarray(g.meta.global_shift)
@@ -62,12 +66,16 @@ def compare_to_gt(built_dir: str | Path, gt_dir: str | Path, *, depth: bool = Tr
     if depth:
         import cv2
 
-        rel_all, per_frame = [], []
+        from ..mvs.qa import depth_vs_gt
+
+        rel_all, per_frame, dense_rows = [], [], []
         for f in common:
             d = b.load_depth(f.frame_id)
             gd = g.load_depth(f.frame_id)
             if gd.shape != d.shape:  # GT at another size: nearest, so no mixing across edges
                 gd = cv2.resize(gd, (d.shape[1], d.shape[0]), interpolation=cv2.INTER_NEAREST)
+            if f.kind == "dense":  # before the skip below: an empty dense map counts as 0 coverage
+                dense_rows.append(depth_vs_gt(d, gd, b.meta.depth_range))
             m = (d > 0) & (gd > 0)
             if not m.any():
                 continue
@@ -80,6 +88,16 @@ def compare_to_gt(built_dir: str | Path, gt_dir: str | Path, *, depth: bool = Tr
                             "frame_median_abs_rel": float(np.median(per_frame)),
                             "frame_mean_abs_rel": float(np.mean(per_frame)),
                             "within_1pct": float(np.mean(r < 0.01)), "frames": len(per_frame)}  # fmt: skip
+        rows = [r for r in dense_rows if "abs_rel" in r]
+        if rows:
+            out["dense"] = {
+                "frames": len(dense_rows),
+                "abs_rel": float(np.mean([r["abs_rel"] for r in rows])),
+                "abs_rel_max_frame": float(np.max([r["abs_rel"] for r in rows])),
+                "fine_delta1": float(np.mean([r["fine_delta1"] for r in rows])),
+                "coverage": float(np.mean([r["coverage"] for r in dense_rows])),
+                "coverage_min_frame": float(np.min([r["coverage"] for r in dense_rows])),
+            }
     return out
 
 

@@ -1,4 +1,4 @@
-"""The stage runner: ``frames -> sfm -> georeg -> sparse -> publish`` for one recipe.
+"""The stage runner: ``frames -> sfm -> georeg -> sparse -> dense -> publish`` for one recipe.
 
 Layout of a work folder::
 
@@ -29,9 +29,9 @@ checkpoint of that stage (1-based: each finished task or step), ``<stage>:start`
 runs, ``<stage>:commit`` when its outputs are complete but not yet moved, ``<stage>:record``
 after the move and before the record.
 
-New stages (the dense MVS stage of issue 6) register with :func:`register_stage`, e.g.
+New stages register with :func:`register_stage`, as the dense MVS stage does:
 ``register_stage(Stage("dense", ("frames", "sfm", "georeg"), ...), after="sparse")``; the
-publish stage then depends on it and takes ``dense/depth/<frame_id>.npy`` (or
+publish stage reads it as an optional dependency and takes ``dense/depth/<frame_id>.npy`` (or
 ``dense/depth/<sequence>/<frame_id>.npy``) for the frames the recipe marks dense.
 """
 
@@ -484,6 +484,25 @@ def _sparse_run(b: Build, out: Path) -> dict:
     return {"points": s["points"], "frames": len(cov), "mean_coverage": sum(cov) / max(1, len(cov))}
 
 
+def _dense_params(r: Recipe) -> dict:
+    from .dense import dense_conf
+
+    # The resolved conf: its back-end (CUDA or CPU) is part of the key.
+    return {"conf": dense_conf(r), "masks": r.masks, "lidar": _asdict(r.georef.lidar)}
+
+
+def _dense_inputs(r: Recipe) -> list[Path]:
+    lid = r.georef.lidar
+    return r.resolve_glob(lid.files) if lid is not None and r.dense.preset != "none" else []
+
+
+def _dense_run(b: Build, out: Path) -> dict:
+    from .dense import main
+
+    return main(b.recipe, b.dir("frames"), b.dir("sfm"), b.dir("georeg"), out, checkpoint=b.checkpoint,
+                progress=b.log, log_dir=b.logs)  # fmt: skip
+
+
 def _publish_params(r: Recipe) -> dict:
     from .publish import confs
 
@@ -521,6 +540,10 @@ register_stage(Stage("georeg", ("frames", "sfm"), ("uavid3d.build.georeg", "uavi
                      _georeg_params, _georeg_run, _georeg_inputs))  # fmt: skip
 register_stage(Stage("sparse", ("frames", "georeg"), ("uavid3d.build.sparse", "uavid3d.project", *_COMMON),
                      lambda r: dataclasses.asdict(r.sparse), _sparse_run))  # fmt: skip
+_MVS = tuple(f"uavid3d.mvs.{m}" for m in ("stage", "cpu", "cuda", "planesweep", "geometry", "views", "dense",
+                                           "colmap_io", "qa"))  # fmt: skip
+register_stage(Stage("dense", ("frames", "sfm", "georeg"), ("uavid3d.build.dense", "uavid3d.project", *_MVS, *_COMMON),
+                     _dense_params, _dense_run, _dense_inputs))  # fmt: skip
 register_stage(Stage("publish", ("frames", "sfm", "georeg", "sparse"), ("uavid3d.build.publish", *_COMMON),
                      _publish_params, _publish_run, lambda r: [], _publish_dir, _publish_index,
                      optional_deps=("dense",)))  # fmt: skip

@@ -7,12 +7,13 @@ when everything (MANIFEST last) is in place, so a published scene is never parti
 * ``rgb/``, ``depth/`` (uint16 PNG, metres x ``depth_scale``), ``frames.csv``, ``scene.json``;
 * ``colmap/{cameras,images,points3D}.bin``: the georeferenced model (world frame);
 * ``qa/report.json``: registered frames, reprojection error, georeferencing residuals (ICP
-  levels, SfM->LiDAR distances, GCPs), per-frame coverage, AGL and min/median/max depth, and
+  levels, SfM->LiDAR distances, GCPs), the dense stage's back-end and LiDAR roof check (mean,
+  median, 80th percentile), per-frame coverage, AGL and min/median/max depth, and
   histograms of those (the paper's Fig. 3b); ``qa/histograms.png`` plots them.
 
 Everything here is a function of the stage inputs only (no times, no absolute paths), so two
 builds of the same inputs publish byte-identical scenes, whichever executor ran them. Frames
-whose depth label comes from a later ``dense`` stage (issue 6) are taken from
+whose depth label comes from the ``dense`` stage (:mod:`.dense`) are taken from
 ``dense_dir/depth/<frame_id>.npy`` when given; all others carry the sparse label.
 """
 
@@ -168,8 +169,19 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
         tasks.append((str(img_root / iname), str(dpath), str(out), f["frame_id"], conf["depth_format"], float(conf["depth_scale"])))
         rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl})
     n_dense = sum(r.kind == "dense" for r in records)
+    dense_qa = None
+    if dense_dir is not None and (Path(dense_dir) / "qa.json").is_file():
+        q = json.loads((Path(dense_dir) / "qa.json").read_text())
+        # Figures only, no timings: the published scene is a function of the inputs.
+        dense_qa = {"backend": q["backend"], "frames": q["n_frames"], "fused_points": q["n_fused_points"],
+                    "cloud_points": q["n_cloud_points"], "mean_labelled": q["mean_labelled"],
+                    "lidar_roof_check": q.get("lidar_roof_check"),
+                    "per_frame_labelled": {n: v.get("labelled") for n, v in q["frames"].items()}}  # fmt: skip
     meta.extra["labels"] = {"dense": n_dense, "sparse": len(records) - n_dense,
                             "sparse_from": "SfM points, occlusion-aware projection"}  # fmt: skip
+    if dense_qa is not None:
+        meta.extra["labels"]["dense_from"] = (f"multi-view stereo ({dense_qa['backend']}), fused and cleaned "
+                                              "cloud, occlusion-aware projection")  # fmt: skip
     done = (lambda i, r: checkpoint()) if checkpoint else None
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
@@ -198,6 +210,7 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
         "sfm": {"kept": sfm["kept"], "models": sfm["models"], "preset": sfm["conf"]},
         "georef": {k: geo.get(k) for k in ("init", "icp", "residuals", "sor", "sim3")},
         "sparse": {"points": sparse["points"], "filters": sparse["conf"]},
+        "dense": dense_qa,
         "per_frame": rows,
         "histograms": hist,
     }  # fmt: skip

@@ -25,6 +25,7 @@ A recipe says what a scene is made of and how to build it::
                   vertical_datum: ellipsoidal, height_offset_m: -40.0}
       lidar: {files: [lidar/*.laz], vertical_datum: DHHN2016, classes: [2, 6]}
     sparse: {min_track_length: 3, max_reproj_error: 1.5}
+    dense: {preset: auto}              # MVS for the frames of kind dense (none: no MVS)
     masks: null                        # folder of per-frame masks, "{sequence}" expands
     depth_range: [30, 150]
     gdem: {files: [gdem/*.tif], vertical_datum: ellipsoidal}
@@ -203,6 +204,18 @@ class SparseSpec:
 
 
 @dataclass
+class DenseSpec:
+    # A conf of uavid3d.mvs.stage.CONFS: auto (CUDA PatchMatch where pycolmap has CUDA, else
+    # the CPU plane sweep), cpu-planesweep, cpu-planesweep-fast, cuda-patchmatch; or none (no
+    # dense stage: every frame keeps its sparse label).
+    preset: str = "auto"
+    num_sources: int | None = None  # source views per frame
+    fusion_upsample: int | None = None  # 1: fuse at the image size (faster, less coverage)
+    num_threads: int | None = None
+    keep_intermediate: bool = False  # keep COLMAP's depth/normal maps and the raw fused cloud
+
+
+@dataclass
 class GdemSpec:
     files: list[str]
     vertical_datum: str = "ellipsoidal"
@@ -224,6 +237,7 @@ class Recipe:
     sfm: SfmSpec = field(default_factory=SfmSpec)
     georef: GeorefSpec = field(default_factory=GeorefSpec)
     sparse: SparseSpec = field(default_factory=SparseSpec)
+    dense: DenseSpec = field(default_factory=DenseSpec)
     masks: str | None = None
     depth_range: list[float] = field(default_factory=lambda: [30.0, 150.0])
     gdem: GdemSpec | None = None
@@ -415,6 +429,15 @@ def _check_semantics(r: Recipe, fname: str) -> None:
         bad("sfm.preset", f"must be one of {sorted(SFM_PRESETS)}, got {r.sfm.preset!r}" + _suggest(r.sfm.preset, SFM_PRESETS))
     if r.georef.preset not in GEOREG_PRESETS:
         bad("georef.preset", f"must be one of {sorted(GEOREG_PRESETS)}, got {r.georef.preset!r}" + _suggest(r.georef.preset, GEOREG_PRESETS))
+    from ..mvs.stage import CONFS as DENSE_CONFS
+
+    if r.dense.preset != "none" and r.dense.preset not in DENSE_CONFS:
+        known = [*sorted(DENSE_CONFS), "none"]
+        bad("dense.preset", f"must be one of {known}, got {r.dense.preset!r}" + _suggest(r.dense.preset, known))
+    for k in ("num_sources", "fusion_upsample", "num_threads"):
+        v = getattr(r.dense, k)
+        if v is not None and v < (0 if k == "num_threads" else 1):
+            bad(f"dense.{k}", f"must be >= {0 if k == 'num_threads' else 1}, got {v}")
     g = r.georef
     if g.flightlog is not None and "{sequence}" not in g.flightlog.files and len(r.sequences) > 1:
         bad("georef.flightlog.files", "must contain '{sequence}' when the scene has several sequences")

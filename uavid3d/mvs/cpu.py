@@ -12,7 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .colmap_io import write_array
+from .colmap_io import read_array, write_array
 from .geometry import consistency_check, normals_from_depth
 from .planesweep import SweepParams, View, sweep_view, to_gray
 
@@ -32,11 +32,16 @@ def load_gray(path: Path) -> np.ndarray:
 
 def run_cpu(model, mvs_root: Path, frames: list[str], sources: dict[str, list[str]],
             neighbours: dict[str, list[str]], ranges: dict[str, tuple[float, float]],
-            conf: dict, masks: dict[str, np.ndarray] | None = None) -> dict:  # fmt: skip
+            conf: dict, masks: dict[str, np.ndarray] | None = None, *,
+            checkpoint=None) -> dict:  # fmt: skip
     """Depth and normal maps for ``frames`` into ``mvs_root/stereo``. Returns per-frame stats
     (times, valid fractions) for the QA report. ``conf`` keys: ``sweep`` (fields of
     :class:`SweepParams`), ``consistency`` (``max_reproj_px``, ``max_rel_depth``,
-    ``min_consistent``, ``average``), ``normals`` (``step``, ``smooth``)."""
+    ``min_consistent``, ``average``), ``normals`` (``step``, ``smooth``).
+
+    Resumable: a frame whose raw sweep (``<name>.photometric.bin``, written atomically) exists
+    is read back instead of swept again; the caller removes maps of other inputs first.
+    ``checkpoint()`` is called after each swept frame."""
     params = SweepParams(**conf.get("sweep", {}))
     cc = {"max_reproj_px": 1.0, "max_rel_depth": 0.01, "min_consistent": 1, "average": True}
     cc.update(conf.get("consistency", {}))
@@ -52,19 +57,27 @@ def run_cpu(model, mvs_root: Path, frames: list[str], sources: dict[str, list[st
     depths, stats = {}, {}
     for i, n in enumerate(frames):
         t0 = time.perf_counter()
-        ref = View(gray(n), model.cameras[n], model.poses[n])
-        srcs = [View(gray(s), model.cameras[s], model.poses[s]) for s in sources[n]]
-        if not srcs:
-            d = np.zeros(model.cameras[n].shape, np.float32)
-            score = d
+        raw = mvs_root / "stereo/depth_maps" / f"{n}.photometric.bin"
+        resumed = raw.is_file()
+        if resumed:
+            d = read_array(raw)
         else:
-            d, score = sweep_view(ref, srcs, ranges[n], params)
-        if masks is not None and n in masks:
-            d[~masks[n]] = 0
+            ref = View(gray(n), model.cameras[n], model.poses[n])
+            srcs = [View(gray(s), model.cameras[s], model.poses[s]) for s in sources[n]]
+            if not srcs:
+                d = np.zeros(model.cameras[n].shape, np.float32)
+            else:
+                d, _score = sweep_view(ref, srcs, ranges[n], params)
+            if masks is not None and n in masks:
+                d[~masks[n]] = 0
+            write_array(raw, d)
         depths[n] = d
         stats[n] = {"sweep_s": time.perf_counter() - t0, "photometric_valid": float((d > 0).mean()),
                     "depth_range": list(ranges[n]), "sources": list(sources[n])}  # fmt: skip
-        write_array(mvs_root / "stereo/depth_maps" / f"{n}.photometric.bin", d)
+        if resumed:
+            stats[n]["resumed"] = True
+        elif checkpoint is not None:
+            checkpoint()
         log.info("sweep %d/%d %s: %.2fs, %.1f%% valid", i + 1, len(frames), n,
                  stats[n]["sweep_s"], 100 * stats[n]["photometric_valid"])  # fmt: skip
         # Images only needed as sources of earlier frames can go (video: a sliding window).

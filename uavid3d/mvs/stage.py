@@ -228,9 +228,13 @@ def _versions() -> dict:
 
 def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | None = None,
          overwrite: bool = False, lidar: list[Path] | None = None,
-         lidar_shift=(0.0, 0.0, 0.0), masks: Path | None = None) -> Path:  # fmt: skip
+         lidar_shift=(0.0, 0.0, 0.0), masks: Path | None = None, checkpoint=None) -> Path:  # fmt: skip
     """Run the dense stage; see the module docstring for inputs and outputs. Returns the path
-    of the stage record ``out/dense.json``."""
+    of the stage record ``out/dense.json``.
+
+    An interrupted run resumes: depth maps already in ``out/mvs/stereo`` for the same inputs
+    (tagged there with the inputs' fingerprint) are reused; maps of other inputs are removed.
+    ``checkpoint()`` is called after each frame's depth map (the builder's kill hook)."""
     workspace, out = Path(workspace), Path(out)
     conf = resolve_conf(conf)
     model = colmap_io.read_workspace(workspace)
@@ -280,11 +284,16 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
 
     # -- the MVS workspace -------------------------------------------------------------------
     mvs = out / "mvs"
+    tag = mvs / "stereo" / ".inputs"
+    if (mvs / "stereo").exists() and not (tag.is_file() and tag.read_text() == fp and not overwrite):
+        for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
+            shutil.rmtree(mvs / "stereo" / sub, ignore_errors=True)
     colmap_io.write_workspace(mvs, model.names, model.cameras, model.poses,
                               image_dir=workspace / "images", points=model.points,
                               observations=model.observations if model.observations else None,
                               shift_principal_point=True)  # fmt: skip
     colmap_io.write_configs(mvs, frames, sources)
+    tag.write_text(fp)
     mask_arrays = _load_masks(masks, frames, model.cameras)
     mask_dir = None
     if mask_arrays:
@@ -299,7 +308,8 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
     if backend == "cpu-planesweep":
         from .cpu import run_cpu
 
-        per_frame = run_cpu(model, mvs, frames, sources, neighbours, ranges, conf, mask_arrays)
+        per_frame = run_cpu(model, mvs, frames, sources, neighbours, ranges, conf, mask_arrays,
+                            checkpoint=checkpoint)  # fmt: skip
     else:
         from .cuda import run_cuda
 
@@ -318,6 +328,12 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
         if fws != mvs:
             shutil.rmtree(fws / "stereo", ignore_errors=True)
             shutil.rmtree(fws / "images", ignore_errors=True)
+    # COLMAP's multi-threaded fusion emits points in a thread-dependent order; sorted, the
+    # cleaned cloud (voxel means) and thus the labels do not depend on it.
+    order = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
+    pts = pts[order]
+    if len(nrm) == len(order):
+        nrm = nrm[order]
     t_fuse = time.perf_counter() - t0
     t0 = time.perf_counter()
     keep = clean_cloud(pts, **conf["clean"])
