@@ -217,8 +217,19 @@ def test_cpu_stage_end_to_end(toy, tmp_path):
     assert main(CONFS["auto"], root / "workspace", out, **kw) == rec_path
     assert rec_path.stat().st_mtime_ns == mtime
     (out / depth_relpath(names[0])).write_bytes(b"junk")
+    first = {n: np.load(out / depth_relpath(n)) for n in names[1:]}
     main(CONFS["auto"], root / "workspace", out, **kw)
     np.testing.assert_array_equal(np.load(out / depth_relpath(names[0])).shape, gt[names[0]].shape)
+    # That rerun resumed from the raw sweeps already there (same inputs): same labels.
+    qa2 = json.loads((out / "qa.json").read_text())
+    if qa2["backend"] == "cpu-planesweep":
+        assert all(qa2["frames"][n].get("resumed") for n in names)
+    for n in names[1:]:
+        np.testing.assert_array_equal(np.load(out / depth_relpath(n)), first[n])
+    # Other inputs (a changed conf) never reuse those maps.
+    main({"backend": "auto", "sweep": {"min_zncc": 0.55}}, root / "workspace", out, **kw)
+    qa3 = json.loads((out / "qa.json").read_text())
+    assert not any(qa3["frames"][n].get("resumed") for n in names)
 
 
 def test_stage_input_errors(toy, tmp_path):

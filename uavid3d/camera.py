@@ -36,7 +36,7 @@ __all__ = [
 def _check(arr, shape, name):
     """Check that ``arr`` has ``shape`` (``None`` = any); return it as float64."""
     a = np.asarray(arr, dtype=np.float64)
-    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape)):
+    if a.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, a.shape, strict=False)):
         raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
     return a
 

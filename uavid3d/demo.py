@@ -198,7 +198,7 @@ def write_report(out: Path, results, datasets, build_info, timings) -> Path:
             maps = sorted((d / "error_maps").glob("*.png"))[:4]
             parts.append("".join(_img(m) for m in maps))
     parts.append("<h2>Built scenes: QA</h2>")
-    for p, dirs in datasets.items():
+    for dirs in datasets.values():
         for s in dirs:
             for png in sorted(s.glob("qa/*.png")):
                 parts.append(f"<h3>{html.escape(s.name)}: {html.escape(png.stem)}</h3>{_img(png, 900)}")

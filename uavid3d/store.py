@@ -31,8 +31,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .errors import InputError
 from .camera import Camera, pose_from_qt, qt_from_pose
+from .errors import InputError
 
 __all__ = [
     "FORMAT_VERSION",

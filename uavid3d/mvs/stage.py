@@ -77,6 +77,9 @@ _COMMON = {
     "labels": {"window": [5, 7], "rel_threshold": 0.04, "size": None, "max_depth": None},
     "lidar": {"classes": [6], "k": 8},
     "num_threads": 2,
+    # COLMAP's fusion with several threads merges points in a thread-dependent way (a few labels
+    # differ between runs, measured); one thread keeps the published labels reproducible.
+    "fusion_threads": 1,
     "keep_intermediate": False,
 }
 
@@ -321,7 +324,7 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
     t0 = time.perf_counter()
     fws = prepare_fusion_maps(mvs, out / "fusion", frames, int(conf["fusion_upsample"]))
     pts, nrm = fuse(fws, out / "fused.ply", options=conf["fusion"],
-                    mask_dir=mask_dir, num_threads=conf["num_threads"])  # fmt: skip
+                    mask_dir=mask_dir, num_threads=conf.get("fusion_threads", conf["num_threads"]))  # fmt: skip
     if not conf.get("keep_intermediate", False):
         # The upsampled maps (~35 MB a frame) and the raw cloud are derived data.
         (out / "fused.ply").unlink(missing_ok=True)
