@@ -105,6 +105,22 @@ def test_paper_entries_are_marked_everywhere(entries):
     assert "| UAVid Germany | Depth Anything | tandepth | **0.031** | **0.143** | **2.800** |" in md
 
 
+def test_shipped_synthetic_board_comes_from_the_demo(entries):
+    """The repository's leaderboard carries the demo's results on the built synthetic scenes:
+    every preset's scenes, both model presets, every demo method, with the reproducing command."""
+    from uavid3d.demo import DEMO_METHODS, DEMO_MODELS, DEMO_PRESETS
+
+    syn = [e for e in entries if e.get("board") == "synthetic"]
+    assert syn and all(e["source"] == "uavid3d" and e["command"].startswith("uavid3d demo ") for e in syn)
+    scenes = {e["dataset"] for e in syn}
+    assert {s.rsplit("-", 1)[0] for s in scenes} == set(DEMO_PRESETS)
+    assert {e["model"] for e in syn} == set(DEMO_MODELS)
+    for e in syn:
+        assert {r["scaling"] for r in e["results"]} == set(DEMO_METHODS), e["id"]
+        for r in e["results"]:
+            assert r["n_scaled"] == r["n_frames"] > 0 and 0 < r["metrics"]["abs_rel"] < 1, (e["id"], r)
+
+
 def test_shipped_readme_and_page_are_rendered_from_the_entries(entries, tmp_path):
     shutil.copytree(LB / "entries", tmp_path / "entries")
     md, page = render(tmp_path)

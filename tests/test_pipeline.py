@@ -192,6 +192,9 @@ def test_dense_stage_feeds_publish(tiny_reference):  # noqa: F811
     roof = qa["dense"]["lidar_roof_check"]["point_to_surface"]
     assert roof["n"] > 0 and roof["median"] is not None
     assert scene.meta.extra["labels"]["dense"] == qa["dense"]["frames"]
+    # georeferencing QA warnings travel into the report (the tiny world aligns to ~2.6 m)
+    med = qa["georef"]["residuals"]["sfm_to_lidar_stable"]["median_m"]
+    assert any("SfM->LiDAR median" in w for w in qa["georef"]["warnings"]) == (med > 1.0)
     for f in scene.frames:
         seq = f.frame_id.rsplit("_", 1)[0]
         src = build / ("dense" if f.kind == "dense" else "sparse") / "depth"

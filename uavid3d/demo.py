@@ -20,6 +20,7 @@ from __future__ import annotations
 import base64
 import html
 import json
+import shlex
 import time
 from pathlib import Path
 
@@ -32,11 +33,17 @@ QUICK_PRESETS = ("tiny",)
 DEMO_MODELS = ("da-like", "ssl-like")
 DEMO_METHODS = ("reference-lsq", "fixed", "camera-height", "tandepth", "tandepth-robust")
 CALIBRATION_PRESET = "flat-urban"
-# The demo's world: the presets' flights cut to 16 frames per sequence at 256x512 (the presets'
-# defaults, 30 frames at 512x1024, take ~25 min per preset here); `uavid3d synth` and
-# `uavid3d build` make the full-size scenes.
-DEMO_FRAMES = 16
-DEMO_SIZE = (256, 512)
+# The demo's world: the presets' flights cut to 24 frames per sequence at 384x768 (the presets'
+# defaults, 30 frames at 512x1024, take ~12 min per preset here; `uavid3d synth` and
+# `uavid3d build` make those). Measured (camera centres vs GT after georeferencing, median):
+# 24 frames at 384x768 keep every scene within 0.04-1.9 m; at 16 frames global SfM merged
+# flat-shallow-a wrongly (centres ~150 m off) and hilly-mixed-a to 3.8 m; at 256x512 flat-urban-b
+# reconstructed with a wrong shape.
+DEMO_FRAMES = 24
+DEMO_SIZE = (384, 768)
+# Fusion on the image grid instead of twice its size (dense.fusion_upsample 1): ~40 % less
+# dense-stage time for ~6 points of label coverage; the recipes keep 2.
+DEMO_FUSION_UPSAMPLE = 1
 
 
 def recipes_dir() -> Path:
@@ -51,7 +58,7 @@ def _log(msg: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size) -> dict:
+def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size, fusion_upsample=None) -> dict:
     """One preset: synthesize it (unless done) and build its scenes; runs in a worker process."""
     from .build.pipeline import run_build
     from .build.recipe import load_recipes
@@ -68,6 +75,8 @@ def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size) -> 
     for recipe in load_recipes(recipes_dir() / f"{p}.yaml", inputs=raw):
         if size is not None:
             recipe.frames.size = [int(size[0]), int(size[1])]  # the camera spec rescales with it
+        if fusion_upsample is not None:
+            recipe.dense.fusion_upsample = fusion_upsample
         _log(f"building {recipe.scene}")
         t0 = time.perf_counter()
         res = run_build(recipe, out / "build" / recipe.scene)
@@ -131,7 +140,8 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     build_info: dict[str, dict] = {}
     t0 = time.perf_counter()
     with _pool(min(n_workers, len(presets))) as pool:
-        futs = [pool.submit(_synth_and_build, p, out, seed, frames, size) for p in presets]
+        fu = None if quick else DEMO_FUSION_UPSAMPLE
+        futs = [pool.submit(_synth_and_build, p, out, seed, frames, size, fu) for p in presets]
         for f in futs:
             r = f.result()
             datasets[r["preset"]] = [Path(d) for d in r["datasets"]]
@@ -160,11 +170,17 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
 
     # 4. leaderboard and report
     lb = out / "leaderboard"
+    # The command that reproduces the entries (not this process's argv: paths differ per machine).
+    cmd = ["uavid3d", "demo", *(["--quick"] if quick else []), "--seed", str(seed), "--presets", *presets]
+    if frames is not None:
+        cmd += ["--frames", str(frames)]
+    if size is not None:
+        cmd += ["--size", f"{size[0]}x{size[1]}"]
     for model, by_scene in results.items():
         for scene, d in by_scene.items():
             leaderboard.add_entry(d, lb, force=True, id=f"demo-{model}-{scene}",
-                                  title=f"uavid3d demo: {model} on {scene} (synthetic)",
-                                  board="synthetic", model=model)  # fmt: skip
+                                  title=f"uavid3d demo: {model} on {scene} (synthetic, built)",
+                                  board="synthetic", model=model, command=shlex.join(cmd))  # fmt: skip
     leaderboard.render(lb)
     timings["total"] = round(time.perf_counter() - t_start, 1)
     report = write_report(out, results, datasets, build_info, timings)

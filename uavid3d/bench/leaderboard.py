@@ -341,6 +341,16 @@ def _md_escape(s: str) -> str:
     return str(s).replace("|", "\\|").replace("\n", " ")
 
 
+def _provenance_groups(es) -> list[list[dict]]:
+    """Entries that one run made (same command, protocol, version, date): one provenance line
+    each group, in first-appearance order."""
+    groups: dict[tuple, list[dict]] = {}
+    for e in es:
+        key = (e["command"], e["protocol_version"], e["uavid3d_version"], e["date"])
+        groups.setdefault(key, []).append(e)
+    return list(groups.values())
+
+
 def render_markdown(entries) -> str:
     from .. import PROTOCOL_VERSION
 
@@ -371,8 +381,11 @@ def render_markdown(entries) -> str:
                 out += [_md_escape(es[0]["caption"]), ""]
             out += [f"Protocol: {_md_escape(es[0].get('protocol', es[0]['protocol_version']))}.", ""]
         else:
-            for e in es:
-                out.append(f"- `{e['id']}`: model {_md_escape(e['model'])}, protocol "
+            for g in _provenance_groups(es):
+                e = g[0]
+                ids = ", ".join(f"`{x['id']}`" for x in g)
+                models = ", ".join(dict.fromkeys(_md_escape(str(x["model"])) for x in g))
+                out.append(f"- {ids}: model {models}, protocol "
                            f"{e['protocol_version']}, uavid3d {e['uavid3d_version']}, {e['date']}; "
                            f"`{_md_escape(e['command'])}`")  # fmt: skip
             out.append("")
@@ -502,8 +515,11 @@ def render_html(entries) -> str:
                 body.append(f'<p class="meta">{e_(es[0]["caption"])}</p>')
             body.append(f'<p class="meta">Protocol: {e_(str(es[0].get("protocol", es[0]["protocol_version"])))}</p>')
         else:
-            for e in es:
-                body.append(f'<p class="meta"><code>{e_(e["id"])}</code>: model {e_(str(e["model"]))}, protocol '
+            for g in _provenance_groups(es):
+                e = g[0]
+                ids = ", ".join(f"<code>{e_(x['id'])}</code>" for x in g)
+                models = ", ".join(dict.fromkeys(e_(str(x["model"])) for x in g))
+                body.append(f'<p class="meta">{ids}: model {models}, protocol '
                             f'{e_(str(e["protocol_version"]))}, uavid3d {e_(str(e["uavid3d_version"]))}, '
                             f'{e_(str(e["date"]))}; <code>{e_(str(e["command"]))}</code></p>')  # fmt: skip
         head = [("Scene", "text"), ("Model", "text"), ("Scaling", "text")] + ([("Variant", "text")] if variant else [])

@@ -82,6 +82,10 @@ PRESETS = {
         "lidar_margin_m": 40.0,
         "max_init_offset_m": 20.0,
         "agl_radius_m": 5.0,
+        # QA warnings (the build goes on; the report and the log name them): a bent or
+        # mis-registered SfM model shows up as a large residual to the LiDAR, a scale the
+        # scaled ICP wants to move, or most GCPs disagreeing with the similarity.
+        "warn_residual_m": 1.0,
     },
     # No georeferencing: the model stays in its SfM frame (unknown scale); for debugging.
     "none": {},
@@ -728,6 +732,7 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwri
                                progress=lambda lv: say(f"ICP {lv['voxel_m']:g} m: fitness {lv['fitness']:.3f} "
                                                        f"rmse {lv['inlier_rmse_m']:.3f} scale {lv['scale']:.5f}"))  # fmt: skip
         s_icp, s0 = sim3_from_matrix(T)[0], report["init"]["scale"]
+        icp_rejected = False
         if abs(s_icp / s0 - 1) > conf["icp_max_scale_change"]:
             # Flat ground with little structure leaves the scale of point-to-point ICP free (it
             # drifted by 40 % on a small synthetic scene): trust the start's scale instead.
@@ -736,6 +741,7 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwri
                                 max_corr_factor=conf["icp_max_corr_factor"], iterations=conf["icp_iterations"],
                                 with_scaling=False)  # fmt: skip
             levels.append({"rejected": f"scaled ICP changed the scale by {s_icp / s0 - 1:+.2%}"})
+            icp_rejected = True
             levels += lv2
         tick()
         Ls = L[stable]
@@ -762,6 +768,20 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwri
         tree_st = cKDTree(L[stable]) if lid.classes else tree_all
         d_st, _ = tree_st.query(_apply(M, xyz[keep][src_ok]), k=1, workers=1)
         report["residuals"] = {"sfm_to_lidar_all": _dist_stats(d_all), "sfm_to_lidar_stable": _dist_stats(d_st)}
+        warnings = []
+        med = report["residuals"]["sfm_to_lidar_stable"].get("median_m")
+        if med is not None and med > conf.get("warn_residual_m", 1.0):
+            warnings.append(f"SfM->LiDAR median distance {med:.2f} m > {conf.get('warn_residual_m', 1.0)} m: "
+                            "the SfM model may be bent or wrongly merged")  # fmt: skip
+        if icp_rejected:
+            warnings.append(f"scaled ICP wanted to change the scale by {s_icp / s0 - 1:+.1%} (kept the start's)")
+        init = report["init"]
+        if init.get("method") == "gcp" and init.get("outliers") and len(init["outliers"]) >= init.get("inliers", 0):
+            warnings.append(f"{len(init['outliers'])} of {len(init['outliers']) + init.get('inliers', 0)} GCPs "
+                            "disagree with the similarity (outliers)")  # fmt: skip
+        report["warnings"] = warnings
+        for w in warnings:
+            say(f"WARNING: {w}")
         if report["init"]["method"] == "gcp" and gcp_pts[0] is not None:
             r = _apply(M, gcp_pts[0]) - gcp_pts[1]
             report["residuals"]["gcp"] = {
