@@ -217,3 +217,21 @@ def test_dense_preset_none_keeps_sparse_labels(tiny_recipe, tiny_reference, tmp_
     scene = read_scene(res.manifest.parent)
     assert {f.kind for f in scene.frames} == {"sparse"}
     assert json.loads((scene.dir / "qa" / "report.json").read_text())["dense"] is None
+
+
+def test_failed_work_exits_1_with_one_line(tiny_world, tmp_path):  # noqa: F811
+    """Frames without texture: SfM finds no model; the CLI says so in one line (no traceback)
+    and exits 1 (work failed), not 2 (bad input); nothing is published."""
+    import cv2
+
+    world = tmp_path / "world"
+    shutil.copytree(tiny_world, world)
+    for img in (world / "sequences" / "seq3" / "Images").glob("*.png"):
+        cv2.imwrite(str(img), np.full((96, 192, 3), 128, np.uint8))
+    wd = tmp_path / "w"
+    r = run_cli("build", TINY_RECIPE, "--inputs", world, "--workdir", wd, "--scene", "tiny-b")
+    assert r.returncode == 1, r.stderr[-2000:]
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("uavid3d build: tiny-b: failed:") and "no features" in last, r.stderr[-2000:]
+    assert "Traceback" not in r.stderr
+    assert not (wd / "dataset" / "tiny-b").exists()

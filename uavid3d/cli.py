@@ -14,7 +14,7 @@ import importlib
 import sys
 
 from . import __version__
-from .errors import InputError
+from .errors import InputError, UavidError
 
 # Modules that provide commands, in the order `--help` lists them.
 COMMAND_MODULES = [
@@ -97,6 +97,9 @@ def main(argv: list[str] | None = None) -> int:
     except InputError as e:
         print(f"uavid3d {args.command}: error: {e}", file=sys.stderr)
         return EXIT_USAGE
+    except UavidError as e:  # the work failed (e.g. SfM found no model): one line, exit 1
+        print(f"uavid3d {args.command}: failed: {e}", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":
