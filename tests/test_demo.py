@@ -14,6 +14,10 @@ def test_quick_demo_runs_the_whole_chain(tmp_path):
     assert report.exists() and report.stat().st_size > 1000
     html = report.read_text()
     assert "data:image/png;base64" in html  # error maps inlined, no external resources
+    # the QA table names each built scene with its dense back-end
+    from uavid3d.mvs.stage import resolve_conf
+
+    assert "dense back-end" in html and resolve_conf("auto")["backend"] in html
     built = sorted((tmp_path / "build").glob("*/dataset/*/MANIFEST.json"))
     assert built, "the demo must build scenes through the pipeline"
     for m in built:

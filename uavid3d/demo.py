@@ -193,6 +193,33 @@ def _img(path: Path, width: int = 480) -> str:
     return f'<img src="data:image/png;base64,{data}" width="{width}" alt="{html.escape(path.name)}">'
 
 
+def _qa_table(scene_dirs) -> str:
+    """One row per built scene from its ``qa/report.json``: registration, georeferencing
+    residual and warnings, dense labels and the LiDAR roof check."""
+    head = ["scene", "registered", "SfM->LiDAR median (m)", "dense back-end", "dense frames",
+            "labelled (mean)", "roofs median / mean / p80 (m)", "warnings"]  # fmt: skip
+    rows = []
+    for s in scene_dirs:
+        rep = s / "qa" / "report.json"
+        if not rep.exists():
+            continue
+        q = json.loads(rep.read_text())
+        f, geo, d = q["frames"], q.get("georef") or {}, q.get("dense") or {}
+        res = ((geo.get("residuals") or {}).get("sfm_to_lidar_stable") or {}).get("median_m")
+        roof = (d.get("lidar_roof_check") or {}).get("point_to_surface") or {}
+
+        def num(v, fmt="{:.3f}"):
+            return "-" if v is None else fmt.format(v)
+
+        rows.append([s.name, f"{f['registered']}/{f['total']}", num(res), d.get("backend") or "none",
+                     str(d.get("frames", 0)), num(d.get("mean_labelled"), "{:.1%}"),
+                     " / ".join(num(roof.get(k)) for k in ("median", "mean", "p80")),
+                     "; ".join(geo.get("warnings") or []) or "-"])  # fmt: skip
+    th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
+    trs = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
+    return f"<table><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table>"
+
+
 def write_report(out: Path, results, datasets, build_info, timings) -> Path:
     """A self-contained HTML page (images inlined, no network resources)."""
     from .store import atomic_write_bytes
@@ -214,13 +241,11 @@ def write_report(out: Path, results, datasets, build_info, timings) -> Path:
             maps = sorted((d / "error_maps").glob("*.png"))[:4]
             parts.append("".join(_img(m) for m in maps))
     parts.append("<h2>Built scenes: QA</h2>")
-    for dirs in datasets.values():
-        for s in dirs:
-            for png in sorted(s.glob("qa/*.png")):
-                parts.append(f"<h3>{html.escape(s.name)}: {html.escape(png.stem)}</h3>{_img(png, 900)}")
-            qa = s / "qa" / "qa.json"
-            if qa.exists():
-                parts.append(f"<pre>{html.escape(qa.read_text()[:4000])}</pre>")
+    scene_dirs = [s for dirs in datasets.values() for s in dirs]
+    parts.append(_qa_table(scene_dirs))
+    for s in scene_dirs:
+        for png in sorted(s.glob("qa/*.png")):
+            parts.append(f"<h3>{html.escape(s.name)}: {html.escape(png.stem)}</h3>{_img(png, 900)}")
     parts.append(f"<h2>Timings (s)</h2><pre>{html.escape(json.dumps(timings, indent=1))}</pre>")
     parts.append(f"<h2>Build stages</h2><pre>{html.escape(json.dumps(build_info, indent=1, default=str)[:20000])}</pre>")
     path = out / "report.html"
