@@ -254,6 +254,8 @@ def write_report(out: Path, results, datasets, build_info, timings) -> Path:
 
 
 def register(sub) -> None:
+    from .synth.cli import parse_size
+
     p = sub.add_parser(
         "demo",
         help="run the whole job on the synthetic world (synth, build, evaluate, leaderboard)",
@@ -266,7 +268,7 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the synthetic world")
     p.add_argument("--frames", type=int, default=None,
                    help=f"frames per sequence (default {DEMO_FRAMES}; --quick: the preset's)")
-    p.add_argument("--size", type=_size, default=None, metavar="HxW",
+    p.add_argument("--size", type=parse_size, default=None, metavar="HxW",
                    help=f"frame size (default {DEMO_SIZE[0]}x{DEMO_SIZE[1]}; --quick: the preset's)")
     p.add_argument("--presets", nargs="+", default=None, help=f"presets (default {' '.join(DEMO_PRESETS)})")
     p.add_argument("--workers", type=int, default=None,
@@ -274,12 +276,3 @@ def register(sub) -> None:
     p.set_defaults(func=lambda a: (run_demo(a.out, quick=a.quick, seed=a.seed, frames=a.frames, size=a.size,
                                              presets=a.presets, workers=a.workers), 0)[1])  # fmt: skip
 
-
-def _size(text: str) -> tuple[int, int]:
-    import argparse
-
-    try:
-        h, w = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"size must be HxW, e.g. 256x512, got {text!r}") from None
-    return h, w

@@ -66,7 +66,7 @@ def compare_to_gt(built_dir: str | Path, gt_dir: str | Path, *, depth: bool = Tr
     if depth:
         import cv2
 
-        from ..mvs.qa import depth_vs_gt
+        from ..mvs.qa import depth_vs_gt, summarize_depth_vs_gt
 
         rel_all, per_frame, dense_rows = [], [], []
         for f in common:
@@ -88,16 +88,9 @@ def compare_to_gt(built_dir: str | Path, gt_dir: str | Path, *, depth: bool = Tr
                             "frame_median_abs_rel": float(np.median(per_frame)),
                             "frame_mean_abs_rel": float(np.mean(per_frame)),
                             "within_1pct": float(np.mean(r < 0.01)), "frames": len(per_frame)}  # fmt: skip
-        rows = [r for r in dense_rows if "abs_rel" in r]
-        if rows:
-            out["dense"] = {
-                "frames": len(dense_rows),
-                "abs_rel": float(np.mean([r["abs_rel"] for r in rows])),
-                "abs_rel_max_frame": float(np.max([r["abs_rel"] for r in rows])),
-                "fine_delta1": float(np.mean([r["fine_delta1"] for r in rows])),
-                "coverage": float(np.mean([r["coverage"] for r in dense_rows])),
-                "coverage_min_frame": float(np.min([r["coverage"] for r in dense_rows])),
-            }
+        dense = summarize_depth_vs_gt(dense_rows)
+        if dense is not None:
+            out["dense"] = dense
     return out
 
 

@@ -104,7 +104,8 @@ def main(recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, out: Path, *
         lidar = recipe.resolve_glob(lid.files)
         # read_lidar_points subtracts the shift; the LiDAR's height offset is added like georeg does.
         shift = [shift[0], shift[1], shift[2] - float(lid.height_offset_m or 0.0)]
-    masks = Path(frames_dir) / "masks" if recipe.masks is not None else None
+    masks = Path(frames_dir) / "masks"  # the recipe's masks as the frames stage resized them
+    masks = masks if masks.is_dir() else None
     say(f"back-end {conf['backend']} on {len(names)} dense frames ({len(registered)} posed views)")
     log = Path(log_dir or out) / "colmap.log"
     with native_log(log) as err, tqdm(total=len(names), desc="dense MVS", unit="frame", leave=False,

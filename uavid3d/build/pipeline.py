@@ -487,8 +487,9 @@ def _sparse_run(b: Build, out: Path) -> dict:
 def _dense_params(r: Recipe) -> dict:
     from .dense import dense_conf
 
-    # The resolved conf: its back-end (CUDA or CPU) is part of the key.
-    return {"conf": dense_conf(r), "masks": r.masks, "lidar": _asdict(r.georef.lidar)}
+    # The resolved conf: its back-end (CUDA or CPU) is part of the key. Masks come with the
+    # frames stage's outputs (a dependency), so they are not repeated here.
+    return {"conf": dense_conf(r), "lidar": _asdict(r.georef.lidar)}
 
 
 def _dense_inputs(r: Recipe) -> list[Path]:
@@ -540,8 +541,11 @@ register_stage(Stage("georeg", ("frames", "sfm"), ("uavid3d.build.georeg", "uavi
                      _georeg_params, _georeg_run, _georeg_inputs))  # fmt: skip
 register_stage(Stage("sparse", ("frames", "georeg"), ("uavid3d.build.sparse", "uavid3d.project", *_COMMON),
                      lambda r: dataclasses.asdict(r.sparse), _sparse_run))  # fmt: skip
-_MVS = tuple(f"uavid3d.mvs.{m}" for m in ("stage", "cpu", "cuda", "planesweep", "geometry", "views", "dense",
-                                           "colmap_io", "qa"))  # fmt: skip
+# Every module of uavid3d.mvs (as the MVS stage's own record hashes them), listed without
+# importing the package.
+_MVS = tuple(f"uavid3d.mvs.{p.stem}" for p in
+             sorted(Path(importlib.util.find_spec("uavid3d.mvs").submodule_search_locations[0]).glob("*.py"))
+             if p.stem != "__init__")  # fmt: skip
 register_stage(Stage("dense", ("frames", "sfm", "georeg"), ("uavid3d.build.dense", "uavid3d.project", *_MVS, *_COMMON),
                      _dense_params, _dense_run, _dense_inputs))  # fmt: skip
 register_stage(Stage("publish", ("frames", "sfm", "georeg", "sparse"), ("uavid3d.build.publish", *_COMMON),

@@ -172,11 +172,11 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
     dense_qa = None
     if dense_dir is not None and (Path(dense_dir) / "qa.json").is_file():
         q = json.loads((Path(dense_dir) / "qa.json").read_text())
-        # Figures only, no timings: the published scene is a function of the inputs.
+        # Figures only, no timings: the published scene is a function of the inputs (per-frame
+        # coverage is in per_frame, from the published labels).
         dense_qa = {"backend": q["backend"], "frames": q["n_frames"], "fused_points": q["n_fused_points"],
                     "cloud_points": q["n_cloud_points"], "mean_labelled": q["mean_labelled"],
-                    "lidar_roof_check": q.get("lidar_roof_check"),
-                    "per_frame_labelled": {n: v.get("labelled") for n, v in q["frames"].items()}}  # fmt: skip
+                    "lidar_roof_check": q.get("lidar_roof_check")}  # fmt: skip
     meta.extra["labels"] = {"dense": n_dense, "sparse": len(records) - n_dense,
                             "sparse_from": "SfM points, occlusion-aware projection"}  # fmt: skip
     if dense_qa is not None:

@@ -26,7 +26,7 @@ def run_check(synth_root: Path, out: Path, *, scene_id: str, sequence: str | Non
               backends: list[str], frames: slice = slice(None),
               overrides: dict | None = None) -> dict:  # fmt: skip
     from ..store import read_scene
-    from .qa import depth_vs_gt
+    from .qa import depth_vs_gt, summarize_depth_vs_gt
     from .stage import CONFS, _merge, depth_relpath, main
     from .testing import workspace_from_scene
 
@@ -48,11 +48,7 @@ def run_check(synth_root: Path, out: Path, *, scene_id: str, sequence: str | Non
         results[b] = {
             "backend_ran": qa["backend"],
             "frames": len(dense),
-            "abs_rel": float(np.mean([r["abs_rel"] for r in rows])),
-            "abs_rel_max_frame": float(np.max([r["abs_rel"] for r in rows])),
-            "fine_delta1": float(np.mean([r["fine_delta1"] for r in rows])),
-            "coverage": float(np.mean([r["coverage"] for r in rows])),
-            "coverage_min_frame": float(np.min([r["coverage"] for r in rows])),
+            **(summarize_depth_vs_gt(rows) or {}),
             "mvs_s_per_frame": qa["times_s"]["mvs_per_frame"],
             "stage_s_per_frame": wall / len(dense),
             "stage_cpu_s": qa["times_s"]["total_cpu"],

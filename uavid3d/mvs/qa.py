@@ -11,7 +11,8 @@ import numpy as np
 from ..errors import InputError
 from ..metrics import compute_metrics, valid_mask
 
-__all__ = ["read_lidar_points", "lidar_check", "observed_by_views", "depth_vs_gt", "distance_stats"]
+__all__ = ["read_lidar_points", "lidar_check", "observed_by_views", "depth_vs_gt", "distance_stats",
+           "summarize_depth_vs_gt"]  # fmt: skip
 
 
 def read_lidar_points(paths, *, classes=(6,), shift=(0.0, 0.0, 0.0), bbox=None,
@@ -138,3 +139,17 @@ def depth_vs_gt(pred: np.ndarray, gt: np.ndarray, depth_range=(30.0, 150.0)) -> 
         m = compute_metrics(np.where(have, pred, 1.0), gt, min_depth=lo, max_depth=hi, mask=have)
         out.update(m)
     return out
+
+
+def summarize_depth_vs_gt(rows: list[dict]) -> dict | None:
+    """Mean and worst frame of :func:`depth_vs_gt` rows; AbsRel and δ̄1 over the frames that
+    have labels, coverage over all (an empty map counts as 0). None without labelled frames."""
+    lab = [r for r in rows if "abs_rel" in r]
+    if not lab:
+        return None
+    return {"frames": len(rows),
+            "abs_rel": float(np.mean([r["abs_rel"] for r in lab])),
+            "abs_rel_max_frame": float(np.max([r["abs_rel"] for r in lab])),
+            "fine_delta1": float(np.mean([r["fine_delta1"] for r in lab])),
+            "coverage": float(np.mean([r["coverage"] for r in rows])),
+            "coverage_min_frame": float(np.min([r["coverage"] for r in rows]))}  # fmt: skip

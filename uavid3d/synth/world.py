@@ -164,6 +164,13 @@ class Roads:
     def n(self):
         return len(self.A)
 
+    def segment(self, s: int):
+        """Start, length, unit direction, left normal and yaw of segment ``s``."""
+        A, B = self.A[s], self.B[s]
+        L = np.linalg.norm(B - A)
+        d = (B - A) / L
+        return A, L, d, np.array([-d[1], d[0]]), np.arctan2(d[1], d[0])
+
     def build_bins(self, extent, size=20.0):
         ab = self.B - self.A
         self.Ax = np.ascontiguousarray(self.A[:, 0])
@@ -939,11 +946,7 @@ class _Builder:
                 continue
             if roads.kind[s] == ROAD_TRACK and spec.layout != "wild":
                 continue
-            A, B = roads.A[s], roads.B[s]
-            L = np.linalg.norm(B - A)
-            d = (B - A) / L
-            nrm = np.array([-d[1], d[0]])
-            yaw = np.arctan2(d[1], d[0])
+            A, L, d, nrm, yaw = roads.segment(s)
             t = rng.uniform(3, 10)
             while t < L - 4:
                 base = A + d * t
@@ -1052,10 +1055,7 @@ class _Builder:
             s = int(rng.integers(roads.n))
             if roads.kind[s] in (ROAD_COUNTRY, ROAD_TRACK):
                 continue
-            A, B = roads.A[s], roads.B[s]
-            L = np.linalg.norm(B - A)
-            d = (B - A) / L
-            nrm = np.array([-d[1], d[0]])
+            A, L, d, nrm, _ = roads.segment(s)
             base = A + d * rng.uniform(5, max(L - 5, 6))
             if not ar.in_settlement(np.array([base[0]]), np.array([base[1]]))[0]:
                 continue
@@ -1235,11 +1235,7 @@ class _Builder:
             for s in range(roads.n):
                 if roads.kind[s] not in (ROAD_STREET, ROAD_MAIN):
                     continue
-                A, B = roads.A[s], roads.B[s]
-                L = np.linalg.norm(B - A)
-                d = (B - A) / L
-                nrm = np.array([-d[1], d[0]])
-                yaw = np.arctan2(d[1], d[0])
+                A, L, d, nrm, yaw = roads.segment(s)
                 t = np.arange(rng.uniform(4, 8), L - 4, 6.5)
                 for side in (-1, 1):
                     park = rng.random(len(t)) < spec.parked_car_prob
@@ -1290,10 +1286,7 @@ class _Builder:
             main = roads.kind[s] == ROAD_MAIN
             if not main and rng.random() > 0.45:
                 continue
-            A, B = roads.A[s], roads.B[s]
-            L = np.linalg.norm(B - A)
-            d = (B - A) / L
-            nrm = np.array([-d[1], d[0]])
+            A, L, d, nrm, _ = roads.segment(s)
             for t in np.arange(rng.uniform(0, 12), L, rng.uniform(11, 16)):
                 for side in (-1, 1):
                     p = A + d * t + side * nrm * (roads.hw[s] + roads.sidewalk[s] + 1.4)
