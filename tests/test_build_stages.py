@@ -13,10 +13,10 @@ import numpy as np
 import pycolmap
 import pytest
 
-from uavid3d.build import frames as frames_stage
-from uavid3d.build import sparse as sparse_stage
-from uavid3d.build.recipe import parse_recipe
-from uavid3d.build.sfm import sequential_pairs
+from uavid3d.builder import frames as frames_stage
+from uavid3d.builder import sparse as sparse_stage
+from uavid3d.builder.recipe import parse_recipe
+from uavid3d.builder.sfm import sequential_pairs
 from uavid3d.camera import Camera, from_pycolmap, pose_from_pycolmap
 from uavid3d.project import project_points
 
@@ -176,7 +176,7 @@ def test_local_vocab_tree_loop_closure_does_not_download(tmp_path):
         cv2.imwrite(str(d / f"f{i}.png"), base[20 * i:20 * i + 200, 30 * i:30 * i + 250])
     code = f"""
 import pycolmap, pathlib
-from uavid3d.build.sfm import build_vocab_tree, _match_task, _BASE
+from uavid3d.builder.sfm import build_vocab_tree, _match_task, _BASE
 db = "{tmp_path}/db.db"
 pycolmap.Database.open(db).close()
 names = sorted(p.name for p in pathlib.Path("{d}").glob("*.png"))

@@ -30,7 +30,7 @@ def tiny_world(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def tiny_recipe(tiny_world):
-    from uavid3d.build.recipe import load_recipe
+    from uavid3d.builder.recipe import load_recipe
 
     return load_recipe(TINY_RECIPE, inputs=tiny_world, scene="tiny-a")
 
@@ -42,7 +42,7 @@ def manifest(workdir: Path, scene: str = "tiny-a") -> dict:
 @pytest.fixture(scope="session")
 def tiny_reference(tiny_recipe, tmp_path_factory):
     """An uninterrupted local build of tiny-a: (workdir, MANIFEST)."""
-    from uavid3d.build.pipeline import run_build
+    from uavid3d.builder.pipeline import run_build
 
     wd = tmp_path_factory.mktemp("ref")
     run_build(tiny_recipe, wd)
@@ -50,8 +50,8 @@ def tiny_reference(tiny_recipe, tmp_path_factory):
 
 
 def run_cli(*args, env_extra: dict | None = None, timeout: float = 180) -> subprocess.CompletedProcess:
-    """``python -m uavid3d.build.cli ARGS`` in a child process (the kill hook SIGKILLs it)."""
+    """``python -m uavid3d.builder.cli ARGS`` in a child process (the kill hook SIGKILLs it)."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", **(env_extra or {})}
     env.pop("UAVID3D_KILL_AT", None) if not env_extra or "UAVID3D_KILL_AT" not in env_extra else None
-    return subprocess.run([sys.executable, "-m", "uavid3d.build.cli", *map(str, args)], env=env,
+    return subprocess.run([sys.executable, "-m", "uavid3d.builder.cli", *map(str, args)], env=env,
                           capture_output=True, text=True, timeout=timeout)  # fmt: skip

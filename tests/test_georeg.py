@@ -9,7 +9,7 @@ import pycolmap
 import pyproj
 import pytest
 
-from uavid3d.build.georeg import (
+from uavid3d.builder.georeg import (
     align_line,
     lidar_crs,
     lidar_normals,

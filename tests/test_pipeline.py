@@ -18,8 +18,8 @@ from test_build_support import (  # noqa: F401 (fixtures)
     tiny_world,
 )
 
-from uavid3d.build.executor import DaskExecutor, LocalExecutor, ProcessExecutor, make_executor
-from uavid3d.build.pipeline import KillHook, run_build, stage_names, workdir_lock
+from uavid3d.builder.executor import DaskExecutor, LocalExecutor, ProcessExecutor, make_executor
+from uavid3d.builder.pipeline import KillHook, run_build, stage_names, workdir_lock
 from uavid3d.errors import InputError
 from uavid3d.store import read_scene, verify
 

@@ -12,8 +12,8 @@ import pytest
 import yaml
 from test_build_support import REPO, TINY_RECIPE, tiny_world  # noqa: F401 (fixture)
 
-from uavid3d.build.pipeline import run_build
-from uavid3d.build.recipe import (
+from uavid3d.builder.pipeline import run_build
+from uavid3d.builder.recipe import (
     RecipeError,
     check_inputs,
     load_recipe,

@@ -2,7 +2,7 @@
 
 1. synthesize the presets (``uavid3d.synth``: raw video frames, LiDAR, GDEM, GCPs, flight logs,
    simulated predictions of two relative-depth models);
-2. build each scene through the real pipeline from the raw inputs only (``uavid3d.build``:
+2. build each scene through the real pipeline from the raw inputs only (``uavid3d.builder``:
    frames, SfM, georeferencing to the LiDAR, dense MVS, depth rendering, publish);
 3. calibrate ``fixed`` on ``flat-urban`` (the paper calibrates on UAVid Germany val), then
    evaluate every scaling method on both models against the *built* dataset, as the paper
@@ -60,8 +60,8 @@ def _log(msg: str) -> None:
 
 def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size, fusion_upsample=None) -> dict:
     """One preset: synthesize it (unless done) and build its scenes; runs in a worker process."""
-    from .build.pipeline import run_build
-    from .build.recipe import load_recipes
+    from .builder.pipeline import run_build
+    from .builder.recipe import load_recipes
     from .synth import generate
 
     raw = out / "raw" / p

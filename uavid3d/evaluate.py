@@ -195,7 +195,7 @@ def evaluate(data, pred, methods: list[str], out, *, calibration=None, scenes=No
     based on the true MSL altitude and a DEM"), what an online system has."""
     if agl_source not in ("frames", "gdem"):
         raise InputError(f"agl source must be 'frames' or 'gdem', got {agl_source!r}")
-    from .cli import versions
+    from .versions import versions
     from .gdem import prepare_scene
     from .metrics import aggregate, compute_metrics
     from .scaling import Frame, load_calibration

@@ -95,11 +95,11 @@ def compare_to_gt(built_dir: str | Path, gt_dir: str | Path, *, depth: bool = Tr
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m uavid3d.build.compare BUILT_SCENE GT_SCENE``: print the figures as JSON."""
+    """``python -m uavid3d.builder.compare BUILT_SCENE GT_SCENE``: print the figures as JSON."""
     import argparse
     import json
 
-    p = argparse.ArgumentParser(prog="python -m uavid3d.build.compare", description=compare_to_gt.__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog="python -m uavid3d.builder.compare", description=compare_to_gt.__doc__.split("\n\n")[0])
     p.add_argument("built", help="a built scene folder, e.g. work/dataset/flat-urban-a")
     p.add_argument("gt", help="its ground truth, e.g. data/synth/flat-urban/gt/flat-urban-a")
     a = p.parse_args(argv)

@@ -1,6 +1,6 @@
 """Commands ``uavid3d build`` and ``uavid3d recipes propose|check``. Thin: parse, call the
-library, print. Register with ``register(subparsers)`` (module ``uavid3d.build.cli``);
-``python -m uavid3d.build.cli ...`` runs the same commands standalone."""
+library, print. Register with ``register(subparsers)`` (module ``uavid3d.builder.cli``);
+``python -m uavid3d.builder.cli ...`` runs the same commands standalone."""
 
 from __future__ import annotations
 

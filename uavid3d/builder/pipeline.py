@@ -533,21 +533,21 @@ def _publish_index(b: Build) -> None:
     write_dataset_index(b.dataset, scenes, protocol_version=PROTOCOL_VERSION)
 
 
-_COMMON = ("uavid3d.build.recipe", "uavid3d.build.common", "uavid3d.store", "uavid3d.camera")
-register_stage(Stage("frames", (), ("uavid3d.build.frames", *_COMMON), _frames_params, _frames_run, _frames_inputs))
-register_stage(Stage("sfm", ("frames",), ("uavid3d.build.sfm", *_COMMON), lambda r: _sfm_conf(r), _sfm_run,
+_COMMON = ("uavid3d.builder.recipe", "uavid3d.builder.common", "uavid3d.store", "uavid3d.camera")
+register_stage(Stage("frames", (), ("uavid3d.builder.frames", *_COMMON), _frames_params, _frames_run, _frames_inputs))
+register_stage(Stage("sfm", ("frames",), ("uavid3d.builder.sfm", *_COMMON), lambda r: _sfm_conf(r), _sfm_run,
                      volatile=("database.db",)))  # fmt: skip
-register_stage(Stage("georeg", ("frames", "sfm"), ("uavid3d.build.georeg", "uavid3d.build.frames", *_COMMON),
+register_stage(Stage("georeg", ("frames", "sfm"), ("uavid3d.builder.georeg", "uavid3d.builder.frames", *_COMMON),
                      _georeg_params, _georeg_run, _georeg_inputs))  # fmt: skip
-register_stage(Stage("sparse", ("frames", "georeg"), ("uavid3d.build.sparse", "uavid3d.project", *_COMMON),
+register_stage(Stage("sparse", ("frames", "georeg"), ("uavid3d.builder.sparse", "uavid3d.project", *_COMMON),
                      lambda r: dataclasses.asdict(r.sparse), _sparse_run))  # fmt: skip
 # Every module of uavid3d.mvs (as the MVS stage's own record hashes them), listed without
 # importing the package.
 _MVS = tuple(f"uavid3d.mvs.{p.stem}" for p in
              sorted(Path(importlib.util.find_spec("uavid3d.mvs").submodule_search_locations[0]).glob("*.py"))
              if p.stem != "__init__")  # fmt: skip
-register_stage(Stage("dense", ("frames", "sfm", "georeg"), ("uavid3d.build.dense", "uavid3d.project", *_MVS, *_COMMON),
+register_stage(Stage("dense", ("frames", "sfm", "georeg"), ("uavid3d.builder.dense", "uavid3d.project", *_MVS, *_COMMON),
                      _dense_params, _dense_run, _dense_inputs))  # fmt: skip
-register_stage(Stage("publish", ("frames", "sfm", "georeg", "sparse"), ("uavid3d.build.publish", *_COMMON),
+register_stage(Stage("publish", ("frames", "sfm", "georeg", "sparse"), ("uavid3d.builder.publish", *_COMMON),
                      _publish_params, _publish_run, lambda r: [], _publish_dir, _publish_index,
                      optional_deps=("dense",)))  # fmt: skip

@@ -5,7 +5,7 @@ Method: a few keyframes per sequence (evenly spread, downscaled to ``max_size``)
 pycolmap, then matching with geometric verification between keyframes of *different*
 sequences: every pair when there are few keyframes, otherwise the ``retrieval`` nearest
 neighbours from a vocabulary tree built here from the keyframes themselves (never a
-downloaded one; see :mod:`uavid3d.build.sfm`). Two sequences are linked when some keyframe
+downloaded one; see :mod:`uavid3d.builder.sfm`). Two sequences are linked when some keyframe
 pair has at least ``min_inliers`` verified matches; scenes are the connected components.
 
 Sequences are found as ``SEQ/Images/*`` (UAVid, synthetic), ``SEQ/*.png|jpg`` or video files,

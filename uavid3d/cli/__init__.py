@@ -1,7 +1,9 @@
-"""Command line: ``uavid3d COMMAND ...``. Thin on purpose: each command lives in the module
-that does the work, which exposes ``register(subparsers)``; that function adds the command's
-parser and sets ``func`` to a callable taking the parsed arguments and returning an exit code.
-Heavy imports happen inside the commands, so ``uavid3d --help`` stays fast.
+"""Command line: ``uavid3d COMMAND ...``. Thin on purpose: one module per command group in this
+package (``uavid3d.cli.build``, ``uavid3d.cli.gdem``, ...), each exposing ``register(subparsers)``;
+that function adds the group's parsers and sets ``func`` to a callable that turns the parsed
+arguments into one library call and returns an exit code. Heavy imports happen inside the
+commands, so ``uavid3d --help`` stays fast. Library code reports through :mod:`logging` (logger
+``uavid3d``); this layer configures it (``-v`` / ``-q``).
 
 Exit codes: 0 success, 1 the work failed (e.g. a check did not pass), 2 bad usage or bad input
 (a clear message names the file and the problem), 130 interrupted.
@@ -11,52 +13,17 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 
-from . import __version__
-from .errors import InputError, UavidError
+from ..errors import InputError, UavidError
+from ..versions import versions
 
 # Modules that provide commands, in the order `--help` lists them.
-COMMAND_MODULES = [
-    "uavid3d.demo",
-    "uavid3d.synth.cli",
-    "uavid3d.build.cli",
-    "uavid3d.gdem",
-    "uavid3d.calibrate",
-    "uavid3d.evaluate",
-    "uavid3d.data.packed",
-    "uavid3d.data.splits",
-    "uavid3d.bench.submission",
-    "uavid3d.bench.leaderboard",
-    "uavid3d.perf",
-]
+COMMAND_MODULES = [f"uavid3d.cli.{m}" for m in (
+    "demo", "synth", "build", "gdem", "evaluate", "data", "submit", "leaderboard", "perf")]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
-
-
-def versions() -> dict[str, str]:
-    """Versions of uavid3d and its key dependencies (like ``rio --show-versions``)."""
-    import platform
-    from importlib import metadata
-
-    out = {"uavid3d": __version__, "python": platform.python_version()}
-    for dist in ("numpy", "pycolmap", "open3d-cpu", "open3d", "rasterio", "pyproj", "laspy",
-                 "opencv-python-headless", "cloth-simulation-filter", "h5py", "pandas",
-                 "dask", "distributed", "matplotlib", "torch"):  # fmt: skip
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            pass
-    try:
-        import rasterio
-
-        out["gdal"] = rasterio.__gdal_version__
-        import pyproj
-
-        out["proj"] = pyproj.proj_version_str
-    except ImportError:
-        pass
-    return out
 
 
 class _Version(argparse.Action):
@@ -77,15 +44,39 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Conventions: docs/conventions.md. Exit codes: 0 ok, 1 failed, 2 bad input.",
     )
     p.add_argument("--version", action=_Version, help="print versions of uavid3d and its dependencies")
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log lines (debug)")
+    p.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
     for name in COMMAND_MODULES:
         importlib.import_module(name).register(sub)
     return p
 
 
+class _Stderr(logging.StreamHandler):
+    """Writes to whatever ``sys.stderr`` is at the time (tests and tqdm swap it)."""
+
+    stream = property(lambda self: sys.stderr, lambda self, value: None)
+
+
+def configure_logging(verbose: int = 0, quiet: bool = False) -> None:
+    """Library log lines go to stderr as plain text (the message only, as the tools print them).
+    INFO by default, DEBUG with ``-v``, WARNING with ``-q``. Only the ``uavid3d`` logger is
+    touched, so a program that imports uavid3d keeps its own logging set-up."""
+    level = logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO
+    log = logging.getLogger("uavid3d")
+    log.setLevel(level)
+    if not any(getattr(h, "_uavid3d", False) for h in log.handlers):
+        h = _Stderr()
+        h.setFormatter(logging.Formatter("%(message)s"))
+        h._uavid3d = True
+        log.addHandler(h)
+        log.propagate = False
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    configure_logging(args.verbose, args.quiet)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
