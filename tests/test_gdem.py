@@ -18,9 +18,16 @@ from hypothesis import strategies as st
 from pyproj import Transformer
 from rasterio.transform import from_origin
 
-from uavid3d import gdem
 from uavid3d.camera import Camera, look_at
+from uavid3d.cli.gdem import register
 from uavid3d.errors import InputError
+from uavid3d.geo.altitude import agl_from_absolute, altitude_sync
+from uavid3d.geo.datums import normalize_datum, resolve_vertical_shift
+from uavid3d.geo.dem import read_dem
+from uavid3d.geo.densify import densify, grid_triangles
+from uavid3d.geo.lidar import read_lidar_ground
+from uavid3d.geo.prepare import PrepareConfig, prepare
+from uavid3d.geo.tiles import TileStore, WorldFrame
 from uavid3d.project import project_points
 
 ARC = 1 / 3600
@@ -52,7 +59,7 @@ def geo_dem(tmp_path, f, *, H=60, W=80, name="dem.tif", hole=None, tags=None):
 def world_frame(datum="EGM2008", zshift=0.0):
     t = Transformer.from_crs("EPSG:4326", UTM, always_xy=True)
     cx, cy = t.transform(LON0 + 40 * 1.5 * ARC, LAT0 + 30 * ARC)
-    return gdem.WorldFrame(UTM, (round(cx, -1), round(cy, -1), zshift), datum)
+    return WorldFrame(UTM, (round(cx, -1), round(cy, -1), zshift), datum)
 
 
 def to_lonlat(fr, xy):
@@ -73,17 +80,17 @@ def test_ballpark_is_refused_and_would_have_been_a_noop():
     t = Transformer.from_crs("EPSG:4979", "EPSG:4326+3855", always_xy=True, allow_ballpark=True)
     assert t.transform(LON0, LAT0, 100.0)[2] == pytest.approx(100.0)
     with pytest.raises(InputError, match="ballpark"):
-        gdem.resolve_vertical_shift("ellipsoidal", "EGM2008")
-    assert gdem.resolve_vertical_shift("WGS84", "ellipsoidal").method == "none"
-    assert gdem.normalize_datum("EGM2008 height") == "EGM2008"
+        resolve_vertical_shift("ellipsoidal", "EGM2008")
+    assert resolve_vertical_shift("WGS84", "ellipsoidal").method == "none"
+    assert normalize_datum("EGM2008 height") == "EGM2008"
 
 
 def test_offset_reaches_scene_datum_and_shift(tmp_path):
     N = 45.3
     dem = geo_dem(tmp_path, lambda lo, la: plane(lo, la) + N)  # ellipsoidal = ortho + N
     fr = world_frame("DHHN2016", zshift=20.0)
-    cfg = gdem.PrepareConfig(vertical_offset_m=-N, density=0.01)
-    st_ = gdem.prepare(dem, tmp_path / "t", frame=fr, bounds_world=BOUNDS, config=cfg)
+    cfg = PrepareConfig(vertical_offset_m=-N, density=0.01)
+    st_ = prepare(dem, tmp_path / "t", frame=fr, bounds_world=BOUNDS, config=cfg)
     P = st_.all_points().astype(np.float64)
     lon, lat = to_lonlat(fr, P)
     truth = plane(np.asarray(lon), np.asarray(lat)) - fr.shift[2]
@@ -104,8 +111,8 @@ def test_geoid_grid_sign_and_values(tmp_path):
     write_tif(tmp_path / "N.tif", und(np.asarray(glon), np.asarray(glat)), gt, nodata=None)
     dem = geo_dem(tmp_path, lambda lo, la: plane(lo, la) + und(lo, la))
     fr = world_frame("EGM2008")
-    cfg = gdem.PrepareConfig(geoid_grid=str(tmp_path / "N.tif"), density=0.01)
-    st_ = gdem.prepare(dem, tmp_path / "t", frame=fr, bounds_world=BOUNDS, config=cfg)
+    cfg = PrepareConfig(geoid_grid=str(tmp_path / "N.tif"), density=0.01)
+    st_ = prepare(dem, tmp_path / "t", frame=fr, bounds_world=BOUNDS, config=cfg)
     P = st_.all_points().astype(np.float64)
     lon, lat = to_lonlat(fr, P)
     assert np.abs(P[:, 2] - plane(np.asarray(lon), np.asarray(lat))).max() < 0.03
@@ -121,13 +128,13 @@ def test_datum_mismatch_is_detected_and_reported(tmp_path):
     lon, lat = to_lonlat(fr, xy)
     lidar = np.c_[xy, plane(np.asarray(lon), np.asarray(lat)) + rng.normal(0, 0.5, 200)]
     # Wrongly declared as already in DHHN2016: the 45 m gap must stop the preparation.
-    cfg = gdem.PrepareConfig(dem_datum="DHHN2016", density=0.005)
+    cfg = PrepareConfig(dem_datum="DHHN2016", density=0.005)
     with pytest.raises(InputError, match=r"mismatch.*\+45\.\d\d m.*--vertical-offset -45"):
-        gdem.prepare(dem, tmp_path / "bad", frame=fr, bounds_world=BOUNDS, config=cfg,
+        prepare(dem, tmp_path / "bad", frame=fr, bounds_world=BOUNDS, config=cfg,
                      reference=("lidar", lidar))  # fmt: skip
     assert not (tmp_path / "bad" / "index.json").exists()
-    ok = gdem.prepare(dem, tmp_path / "good", frame=fr, bounds_world=BOUNDS,
-                      config=gdem.PrepareConfig(vertical_offset_m=-N, density=0.005),
+    ok = prepare(dem, tmp_path / "good", frame=fr, bounds_world=BOUNDS,
+                      config=PrepareConfig(vertical_offset_m=-N, density=0.005),
                       reference=("lidar", lidar))  # fmt: skip
     chk = ok.index["datum_checks"][0]
     assert chk["ok"] and abs(chk["median_m"]) < 0.3
@@ -151,7 +158,7 @@ def test_lidar_las_reference_through_the_cli(tmp_path):
     las.z = plane(np.asarray(lon), np.asarray(lat))
     las.classification = np.full(300, 2, np.uint8)
     las.write(tmp_path / "g.las")
-    got = gdem.read_lidar_ground(tmp_path / "g.las", fr)
+    got = read_lidar_ground(tmp_path / "g.las", fr)
     assert (
         len(got) == 300 and np.abs(np.sort(got[:, 2]) - np.sort(las.z - fr.shift[2])).max() < 0.02
     )
@@ -164,7 +171,7 @@ def test_lidar_las_reference_through_the_cli(tmp_path):
         w.add_frame(FrameRecord("q_000000", "q", 0, "dense", cam,
                                 look_at([0, 0, 140], [0, 50, 100])), None, None)  # fmt: skip
     parser = argparse.ArgumentParser()
-    gdem.register(parser.add_subparsers())
+    register(parser.add_subparsers())
     common = ["gdem", "prepare", str(dem), "--scene", str(tmp_path / "ds" / "s1"), "--density",
               "0.005", "--lidar", str(tmp_path / "g.las"), "--margin", "300"]  # fmt: skip
     a = parser.parse_args(common + ["--dem-datum", "EGM2008", "--out", str(tmp_path / "x")])
@@ -179,27 +186,27 @@ def test_lidar_las_reference_through_the_cli(tmp_path):
 def test_undeclared_datum_is_refused(tmp_path):
     dem = geo_dem(tmp_path, plane, tags={})
     with pytest.raises(InputError, match="does not declare its vertical datum"):
-        gdem.prepare(dem, tmp_path / "t", frame=world_frame(), bounds_world=BOUNDS)
+        prepare(dem, tmp_path / "t", frame=world_frame(), bounds_world=BOUNDS)
 
 
 # -- reading, triangulation, densification -------------------------------------------------------
 def test_windowed_read_respects_nodata_and_window(tmp_path):
     hole = (slice(20, 30), slice(30, 45))
     p = geo_dem(tmp_path, plane, hole=hole)
-    d = gdem.read_dem(p)
+    d = read_dem(p)
     assert np.isnan(d.z[hole]).all() and np.isfinite(d.z).sum() == d.z.size - 150
     lonb = (LON0 + 10 * 1.5 * ARC, LAT0 + 10 * ARC, LON0 + 20 * 1.5 * ARC, LAT0 + 20 * ARC)
-    w = gdem.read_dem(p, bounds=lonb, pad=0)
+    w = read_dem(p, bounds=lonb, pad=0)
     assert w.z.shape == (10, 10) and w.window == (40, 10, 10, 10)
     with pytest.raises(InputError, match="does not overlap"):
-        gdem.read_dem(p, bounds=(10, 10, 11, 11))
+        read_dem(p, bounds=(10, 10, 11, 11))
 
 
 @settings(max_examples=40, deadline=None)
 @given(st.integers(2, 9), st.integers(2, 9), st.integers(0, 2**31 - 1))
 def test_grid_triangles_cover_valid_cells_only(R, C, seed):
     valid = np.random.default_rng(seed).random((R, C)) > 0.3
-    tri = gdem.grid_triangles(valid)
+    tri = grid_triangles(valid)
     rr, cc = np.divmod(tri, C)
     assert valid.ravel()[tri].all()
     # Each triangle stays inside one grid cell: no sliver across a hole or the hull.
@@ -232,15 +239,15 @@ def test_densify_density_and_coverage():
     valid[:6, 8:] = False  # notch: the convex hull would cover it
     valid[8:10, 3:5] = False  # hole
     nodes = np.c_[xx.ravel(), yy.ravel(), z.ravel()]
-    tri = gdem.grid_triangles(valid)
+    tri = grid_triangles(valid)
     dens = 0.05
-    P = gdem.densify(nodes, tri, dens, seed=3)
+    P = densify(nodes, tri, dens, seed=3)
     cells = (valid[:-1, :-1] & valid[:-1, 1:] & valid[1:, :-1] & valid[1:, 1:]).sum()
     q = valid[:-1, :-1].astype(int) + valid[:-1, 1:] + valid[1:, :-1] + valid[1:, 1:]
     area_h = 900.0 * (cells + 0.5 * (q == 3).sum())
     area_s = area_h * np.hypot(1, 0.2)  # surface area of the slope
     assert abs(len(P) - dens * area_s) <= 1
-    Ph = gdem.densify(nodes, tri, dens, seed=3, area="horizontal")
+    Ph = densify(nodes, tri, dens, seed=3, area="horizontal")
     assert abs(len(Ph) - dens * area_h) <= 1
     # Every point on the surface, none in the notch or the hole.
     np.testing.assert_allclose(P[:, 2], 0.2 * P[:, 0], atol=1e-9)
@@ -256,8 +263,8 @@ def test_densify_density_and_coverage():
     expect = dens * 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
     assert np.all(counts >= np.floor(expect)) and np.all(counts <= np.ceil(expect) + 0)
     # Seeded.
-    np.testing.assert_array_equal(P, gdem.densify(nodes, tri, dens, seed=3))
-    assert not np.array_equal(P, gdem.densify(nodes, tri, dens, seed=4))
+    np.testing.assert_array_equal(P, densify(nodes, tri, dens, seed=3))
+    assert not np.array_equal(P, densify(nodes, tri, dens, seed=4))
 
 
 # -- tiles ---------------------------------------------------------------------------------------
@@ -265,8 +272,8 @@ def test_densify_density_and_coverage():
 def store(tmp_path_factory):
     rng = np.random.default_rng(0)
     P = np.c_[rng.uniform(-900, 700, (60_000, 2)), rng.normal(0, 3, 60_000)]
-    fr = gdem.WorldFrame(UTM, (400000.0, 5800000.0, 0.0), "EGM2008")
-    return gdem.TileStore.write(tmp_path_factory.mktemp("tiles"), P, frame=fr, tile_size=150.0)
+    fr = WorldFrame(UTM, (400000.0, 5800000.0, 0.0), "EGM2008")
+    return TileStore.write(tmp_path_factory.mktemp("tiles"), P, frame=fr, tile_size=150.0)
 
 
 @settings(
@@ -318,24 +325,24 @@ def test_altitude_sync_and_agl(tmp_path):
     N = 40.0
     dem = geo_dem(tmp_path, lambda lo, la: plane(lo, la) + N)
     fr = world_frame("EGM2008", zshift=50.0)
-    st_ = gdem.prepare(dem, tmp_path / "t", frame=fr, bounds_world=BOUNDS,
-                       config=gdem.PrepareConfig(vertical_offset_m=-N, density=0.002))  # fmt: skip
+    st_ = prepare(dem, tmp_path / "t", frame=fr, bounds_world=BOUNDS,
+                       config=PrepareConfig(vertical_offset_m=-N, density=0.002))  # fmt: skip
     s = st_.surface
     xy = np.array([123.0, -77.0])
     lon, lat = to_lonlat(fr, xy[None])
     ground = plane(np.asarray(lon), np.asarray(lat))[0] - 50.0
     # Nearest DEM post (paper) is within half a post of the truth on this slope (< 1.2 m).
-    shift = gdem.altitude_sync(rel_alt_ref=0.0, ref_xy=xy, surface=s)
+    shift = altitude_sync(rel_alt_ref=0.0, ref_xy=xy, surface=s)
     assert abs(shift - ground) < 1.2
     node = s.nearest_node(*xy)[0]
     assert np.hypot(*(node[:2] - xy)) < 30
-    exact = gdem.altitude_sync(
+    exact = altitude_sync(
         rel_alt_ref=2.0, ref_xy=xy, surface=s, ref_agl=2.0, method="bilinear"
     )
     assert exact == pytest.approx(ground, abs=0.02)
     # AGL of a camera 45 m above the ground: absolute height minus the DEM below it.
     T = look_at([xy[0], xy[1], ground + 45.0], [xy[0], xy[1] + 50, ground])
     assert st_.agl(T) == pytest.approx(45.0, abs=0.02)
-    assert gdem.agl_from_absolute(ground + 45.0, xy[0], xy[1], s) == pytest.approx(45.0, abs=0.02)
+    assert agl_from_absolute(ground + 45.0, xy[0], xy[1], s) == pytest.approx(45.0, abs=0.02)
     with pytest.raises(InputError, match="outside the DEM"):
-        gdem.altitude_sync(0.0, (1e5, 1e5), s)
+        altitude_sync(0.0, (1e5, 1e5), s)

@@ -9,20 +9,19 @@ import pycolmap
 import pyproj
 import pytest
 
-from uavid3d.builder.georeg import (
-    align_line,
-    lidar_crs,
+from uavid3d.builder.georeg_init import align_line
+from uavid3d.builder.icp import (
     lidar_normals,
-    read_flightlog,
-    read_gcp_file,
-    read_lidar,
     robust_refine,
     scaled_icp,
     sim3_from_matrix,
     sim3_matrix,
-    statistical_outlier_removal,  # fmt: skip
+    statistical_outlier_removal,
 )
 from uavid3d.errors import InputError
+from uavid3d.geo.flightlog import read_flight_log as read_flightlog
+from uavid3d.geo.gcp import read_gcp_file
+from uavid3d.geo.lidar import lidar_crs, read_lidar
 
 
 def rot(axis, deg):

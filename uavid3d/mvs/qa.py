@@ -3,12 +3,9 @@ truth exists (synthetic world), dense depth against GT depth."""
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import numpy as np
 
-from ..errors import InputError
+from ..geo.lidar import read_lidar
 from ..metrics import compute_metrics, valid_mask
 
 __all__ = ["read_lidar_points", "lidar_check", "observed_by_views", "depth_vs_gt", "distance_stats",
@@ -17,43 +14,30 @@ __all__ = ["read_lidar_points", "lidar_check", "observed_by_views", "depth_vs_gt
 
 def read_lidar_points(paths, *, classes=(6,), shift=(0.0, 0.0, 0.0), bbox=None,
                       chunk_size: int = 2_000_000) -> np.ndarray:  # fmt: skip
-    """Points (N, 3) of the given ASPRS ``classes`` from LAS/LAZ files (laspy, in chunks, so a
-    tile of hundreds of millions of points is never held at once), minus the global ``shift``
-    (world frame), optionally cropped to ``bbox`` = (min xyz, max xyz) in the world frame."""
-    import laspy
-
-    shift = np.asarray(shift, dtype=np.float64)
-    out = []
-    for p in [paths] if isinstance(paths, (str, os.PathLike)) else paths:
-        p = Path(p)
-        try:
-            with laspy.open(str(p)) as f:
-                for chunk in f.chunk_iterator(chunk_size):
-                    cls = np.asarray(chunk.classification)
-                    keep = np.isin(cls, classes)
-                    if not keep.any():
-                        continue
-                    xyz = np.c_[np.asarray(chunk.x)[keep], np.asarray(chunk.y)[keep],
-                                np.asarray(chunk.z)[keep]] - shift  # fmt: skip
-                    if bbox is not None:
-                        lo, hi = np.asarray(bbox[0]), np.asarray(bbox[1])
-                        xyz = xyz[np.all((xyz >= lo) & (xyz <= hi), axis=1)]
-                    out.append(xyz)
-        except (OSError, ValueError, laspy.errors.LaspyException) as e:
-            raise InputError(f"{p}: unreadable LAS/LAZ ({e})") from e
-    return np.concatenate(out) if out else np.zeros((0, 3))
+    """Points (N, 3) of the given ASPRS ``classes`` (default roofs) from LAS/LAZ files, minus the
+    global ``shift`` (world frame), optionally cropped to ``bbox`` = (min xyz, max xyz) in the
+    world frame: :func:`uavid3d.geo.lidar.read_lidar`."""
+    b = None if bbox is None else (*np.asarray(bbox[0]), *np.asarray(bbox[1]))
+    return read_lidar(paths, classes=classes, shift=shift, bbox=b, chunk=chunk_size)[0]
 
 
-def distance_stats(d: np.ndarray) -> dict:
+def distance_stats(d, *, unit: str = "", percentiles=(80,), below=(0.35,), above=(1.0,),
+                   empty_keys: bool = True) -> dict:  # fmt: skip
+    """Summary of distances: ``n``, ``mean``, ``median``, ``p<q>`` for each percentile (these
+    with ``unit`` appended, e.g. ``median_m``), ``frac_below_<t>`` / ``frac_above_<t>``.
+    Without distances: ``n`` 0 and, with ``empty_keys``, every other key None.
+
+    The defaults are the roof check's: frac_above_1 catches surfaces that changed between the
+    LiDAR and the video (a building gone, a tree grown over a roof); they pull the mean, not
+    the median."""
     d = np.asarray(d, dtype=np.float64)
+    keys = [f"mean{unit}", f"median{unit}", *(f"p{q}{unit}" for q in percentiles),
+            *(f"frac_below_{t:g}" for t in below), *(f"frac_above_{t:g}" for t in above)]
     if len(d) == 0:
-        return {"n": 0, "mean": None, "median": None, "p80": None, "frac_below_0.35": None,
-                "frac_above_1": None}  # fmt: skip
-    # frac_above_1: surfaces that changed between the LiDAR and the video (a building gone,
-    # a tree grown over a roof) show up here; they pull the mean, not the median.
-    return {"n": int(len(d)), "mean": float(d.mean()), "median": float(np.median(d)),
-            "p80": float(np.percentile(d, 80)), "frac_below_0.35": float((d < 0.35).mean()),
-            "frac_above_1": float((d > 1.0).mean())}  # fmt: skip
+        return {"n": 0, **dict.fromkeys(keys if empty_keys else [])}
+    vals = [float(d.mean()), float(np.median(d)), *(float(np.percentile(d, q)) for q in percentiles),
+            *(float((d < t).mean()) for t in below), *(float((d > t).mean()) for t in above)]
+    return {"n": int(len(d)), **dict(zip(keys, vals, strict=True))}
 
 
 def observed_by_views(points: np.ndarray, views, *, tol: float = 0.02) -> np.ndarray:

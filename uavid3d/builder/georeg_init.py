@@ -1,0 +1,198 @@
+"""The georeg stage's initial similarity (SfM model -> world): from GCPs (triangulated in the
+model, then ``pycolmap.estimate_sim3d_robust``) or from the flight log (camera centres -> GPS
+positions; on a straight flight line the roll about the line comes from the ground plane)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InputError
+from ..geo.crs import parse_crs, transformer
+from ..geo.flightlog import read_flight_log
+from ..geo.gcp import GcpFile
+from .icp import sim3_matrix, sim3_to_matrix
+
+__all__ = ["gcp_init", "flightlog_init", "align_line"]
+
+
+def _match_image(name: str, frames: list[dict]) -> list[dict]:
+    """Frames whose source file is the GCP row's image (full relative path, or a suffix)."""
+    name = name.replace("\\", "/").lstrip("./")
+    hits = [f for f in frames if f["source"] == name or f["source"].endswith("/" + name)]
+    if not hits and "/" in name:
+        # "seq/000012.png" style: sequence name + file name
+        seq, base = name.split("/", 1)[0], name.rsplit("/", 1)[-1]
+        hits = [f for f in frames if f["sequence"] == seq and f["source"].rsplit("/", 1)[-1] == base]
+    return hits
+
+
+def gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, height_offset):
+    import pycolmap
+
+    from ..camera import from_pycolmap
+    from .frames import camera_from_json, source_to_output_pixels
+
+    frames = frames_info["frames"]
+    by_image = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    obs: dict[str, list] = {}
+    report = {"rows": len(gcps.rows), "unmatched_rows": 0, "unregistered_rows": 0}
+    for r in gcps.rows:
+        hits = _match_image(r["image"], frames)
+        if len(hits) > 1:
+            raise InputError(f"{gcps.path}: line {r['line']}: image {r['image']!r} matches frames of "
+                             f"several sequences ({', '.join(h['frame_id'] for h in hits)}); "
+                             "write the image name with its folder")  # fmt: skip
+        if not hits:
+            report["unmatched_rows"] += 1  # the image is not a sampled frame
+            continue
+        f = hits[0]
+        iname = str(Path(f["image"]).relative_to("images"))
+        im = by_image.get(iname)
+        if im is None:
+            report["unregistered_rows"] += 1
+            continue
+        cam = rec.cameras[im.camera_id]
+        dist = None
+        if sfm_info.get("distorted_cameras"):
+            dist = camera_from_json(sfm_info["distorted_cameras"][str(sfm_info["image_camera"][iname])])
+        uv = source_to_output_pixels(frames_info["sequences"][f["sequence"]], r["uv"], dist, from_pycolmap(cam))[0]
+        obs.setdefault(r["name"], []).append((uv, im, cam, r))
+    names, src, tgt, per = [], [], [], []
+    topt = pycolmap.EstimateTriangulationOptions()
+    topt.ransac.max_error = np.radians(0.5)  # angular, ~4 px at 512x1024
+    topt.ransac.random_seed = 0
+    for name in sorted(obs):
+        o = obs[name]
+        if len(o) < 2:
+            per.append({"name": name, "views": len(o), "used": False, "why": "seen in fewer than 2 registered frames"})
+            continue
+        res = pycolmap.estimate_triangulation(np.array([x[0] for x in o]), [x[1].cam_from_world() for x in o],
+                                              [x[2] for x in o], topt)  # fmt: skip
+        if res is None:
+            per.append({"name": name, "views": len(o), "used": False, "why": "triangulation failed"})
+            continue
+        geo = o[0][3]["geo"] - shift + [0, 0, height_offset]
+        names.append(name)
+        src.append(np.asarray(res["xyz"]).ravel())
+        tgt.append(geo)
+        per.append({"name": name, "views": len(o), "inlier_views": int(np.sum(res["inliers"])), "used": True})
+    report["gcps"] = per
+    if len(src) < 3:
+        return None, {**report, "error": f"only {len(src)} GCPs could be triangulated (3 needed)"}
+    src, tgt = np.array(src), np.array(tgt)
+    sim = None
+    # A rough model (small frames, short baselines) triangulates GCPs metres off: widen the
+    # RANSAC threshold step by step rather than give up.
+    for thr in (1.0, 3.0, 10.0):
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = float(conf["gcp_ransac_m"]) * thr
+        ro.random_seed = 0
+        sim = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+        if sim is not None and "tgt_from_src" in sim:
+            report["ransac_threshold_m"] = ro.max_error
+            break
+    if sim is None or "tgt_from_src" not in sim:
+        return None, {**report, "error": "estimate_sim3d_robust found no similarity (collinear GCPs?)"}
+    M = sim3_to_matrix(sim["tgt_from_src"])
+    inl = np.asarray(sim["inlier_mask"], dtype=bool)
+    report["inliers"] = int(inl.sum())
+    report["outliers"] = [n for n, ok in zip(names, inl, strict=True) if not ok]
+    # Only the RANSAC inliers go on to the refinement.
+    report["_src"], report["_tgt"], report["_names"] = src[inl], tgt[inl], [n for n, ok in zip(names, inl, strict=True) if ok]
+    return M, report
+
+
+def flightlog_init(recipe, conf, rec, frames_info, shift):
+    """Camera centres -> GPS positions, robust to a straight flight line."""
+    import pycolmap
+
+    fl = recipe.georef.flightlog
+    tf = None
+    src, tgt = [], []
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    frames_by_seq: dict[str, list[dict]] = {}
+    for f in frames_info["frames"]:
+        frames_by_seq.setdefault(f["sequence"], []).append(f)
+    for seq in recipe.sequences:
+        path = recipe.resolve(fl.files.format(sequence=seq.name))
+        log = read_flight_log(path, complete=True)
+        crs = parse_crs(fl.crs, f"{recipe.name}: georef.flightlog.crs")
+        if tf is None:
+            tf = transformer(crs, recipe.location.crs)
+        if bool(log["geographic"]):
+            E, N = tf.transform(log["lon"], log["lat"])
+            Z = log["alt"]
+        else:
+            E, N = tf.transform(log["x"], log["y"])
+            Z = log["z"]
+        Z = Z + (fl.height_offset_m or 0.0)
+        pos = np.c_[E, N, Z] - shift
+        by_file = {}
+        if "image" in log:  # rows naming the frame's file: no clock needed
+            by_file = {Path(n).name: pos[i] for i, n in enumerate(log["image"]) if n}
+        key = None
+        if "frame" in log or "time" in log:
+            key, order = ((log["frame"], np.argsort(log["frame"])) if "frame" in log
+                          else (log["time"] - fl.time_offset_s, np.argsort(log["time"])))  # fmt: skip
+            key, kpos = key[order], pos[order]
+        for f in frames_by_seq.get(seq.name, []):
+            im = by_name.get(str(Path(f["image"]).relative_to("images")))
+            if im is None:
+                continue
+            g = by_file.get(Path(f["source"].split("#")[0]).name) if "#" not in f["source"] else None
+            if g is None and key is not None:
+                k = f["index"] if "frame" in log else f["time_s"]
+                if k is None or k < key[0] or k > key[-1]:
+                    continue
+                g = np.array([np.interp(k, key, kpos[:, j]) for j in range(3)])
+            if g is None:
+                continue
+            src.append(im.projection_center())
+            tgt.append(g)
+    if len(src) < 3:
+        return None, {"error": f"only {len(src)} registered frames have a flight-log position"}
+    src, tgt = np.array(src), np.array(tgt)
+    sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
+    degenerate = bool(sv[1] < 0.05 * sv[0])
+    report = {"frames": len(src), "degenerate_line": degenerate, "_src": src, "_tgt": tgt}
+    if not degenerate:
+        ro = pycolmap.RANSACOptions()
+        ro.max_error = float(conf["flightlog_ransac_m"])
+        ro.random_seed = 0
+        sim = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+        if sim is not None and "tgt_from_src" in sim:
+            return sim3_to_matrix(sim["tgt_from_src"]), report
+        report["note"] = "robust Sim3 failed; used the line + ground-plane construction"
+    pts = np.array([p.xyz for p in rec.points3D.values()])
+    return align_line(src, tgt, pts), report
+
+
+def align_line(src: np.ndarray, tgt: np.ndarray, ground: np.ndarray) -> np.ndarray:
+    """Similarity (4x4) from camera centres ``src`` (N, 3, model frame) to positions ``tgt``
+    (N, 3, world, z up) on a straight flight line, where the roll about the line is free: the
+    line direction and scale come from the trajectories, the roll from the model's ground
+    (``ground``: (M, 3) model points) whose plane normal is mapped to world up, on the side of
+    the cameras."""
+    cs, cg = src.mean(0), tgt.mean(0)
+    _, _, Vs = np.linalg.svd(src - cs)
+    _, _, Vg = np.linalg.svd(tgt - cg)
+    ds, dg = Vs[0], Vg[0]
+    if np.dot((src - cs) @ ds, (tgt - cg) @ dg) < 0:
+        dg = -dg
+    scale = float(np.std((tgt - cg) @ dg) / np.std((src - cs) @ ds))
+    med = np.median(ground, axis=0)
+    r = np.linalg.norm(ground - med, axis=1)
+    _, _, Vp = np.linalg.svd(ground[r <= np.percentile(r, 90)] - med)
+    n = Vp[2]
+    if np.dot(cs - med, n) < 0:  # the cameras are above the ground
+        n = -n
+
+    def frame(a, b):
+        u2 = b - np.dot(b, a) * a
+        u2 /= np.linalg.norm(u2)
+        return np.stack([a, u2, np.cross(a, u2)], axis=1)
+
+    R = frame(dg, np.array([0.0, 0.0, 1.0])) @ frame(ds, n).T
+    return sim3_matrix(scale, R, cg - scale * R @ cs)
