@@ -2,7 +2,7 @@
 small world built from its raw inputs lands near its ground truth.
 
 The full-size figures (flat-urban, hilly-mixed at 512x1024) take minutes per scene on two
-cores; they are measured with ``uavid3d build`` + ``python -m uavid3d.builder.compare`` (see the
+cores; they are measured with ``uavid3d build`` + ``uavid3d check build`` (see the
 builder's notes), not here."""
 
 from __future__ import annotations
@@ -15,10 +15,11 @@ import pytest
 import yaml
 from test_build_support import TINY_RECIPE, generate_world
 
-from uavid3d.builder.compare import compare_to_gt
+from uavid3d.builder.inputs import check_inputs
 from uavid3d.builder.pipeline import run_build
 from uavid3d.builder.proposal import find_sequences, propose
-from uavid3d.builder.recipe import check_inputs, load_recipe, load_recipes
+from uavid3d.builder.recipe import load_recipe, load_recipes
+from uavid3d.perf.compare import compare_to_gt
 
 
 @pytest.fixture(scope="module")
@@ -84,7 +85,7 @@ def test_small_world_dense_labels_match_ground_truth(small_world, tmp_path):
     """The dense stage through the builder on SfM poses aligned to the LiDAR: dense frames get
     MVS labels close to the exact depth and far denser than the sparse ones; the QA report
     holds the roof check. (Full size, flat-urban / hilly-mixed: AbsRel ~0.005, coverage ~85 %,
-    measured with ``python -m uavid3d.builder.compare``; here 192x384 frames, so looser.)"""
+    measured with ``uavid3d check build``; here 192x384 frames, so looser.)"""
     recipe = next(r for r in load_recipes(TINY_RECIPE, inputs=small_world) if r.scene == "tiny-a")
     recipe.frames.size = [192, 384]
     res = run_build(recipe, tmp_path / "w")

@@ -9,14 +9,7 @@ import shutil
 
 import numpy as np
 import pytest
-from test_build_support import (  # noqa: F401 (fixtures)
-    TINY_RECIPE,
-    manifest,
-    run_cli,
-    tiny_recipe,
-    tiny_reference,  # fmt: skip
-    tiny_world,
-)
+from test_build_support import TINY_RECIPE, manifest, run_cli
 
 from uavid3d.builder.executor import DaskExecutor, LocalExecutor, ProcessExecutor, make_executor
 from uavid3d.builder.pipeline import KillHook, run_build, stage_names, workdir_lock
@@ -47,7 +40,7 @@ def test_executors_same_results_in_input_order():
         make_executor("ftp://x")
 
 
-def test_reference_build_is_published_and_verified(tiny_reference):  # noqa: F811
+def test_reference_build_is_published_and_verified(tiny_reference):
     wd, man = tiny_reference
     scene = read_scene(wd / "dataset" / "tiny-a", check=True)
     # 96x192 px frames: the orbit and the forward pass may not link, and the largest model is
@@ -65,7 +58,7 @@ def test_reference_build_is_published_and_verified(tiny_reference):  # noqa: F81
     assert len(qa["sfm"]["models"]) >= 1 and qa["sfm"]["models"][0]["kept"]
 
 
-def test_second_run_skips_everything(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+def test_second_run_skips_everything(tiny_recipe, tiny_reference, tmp_path):
     wd = tmp_path / "w"
     shutil.copytree(tiny_reference[0], wd)
     res = run_build(tiny_recipe, wd)
@@ -73,7 +66,7 @@ def test_second_run_skips_everything(tiny_recipe, tiny_reference, tmp_path):  # 
     assert differing(manifest(wd), tiny_reference[1]) == []
 
 
-def test_corrupt_stage_output_is_detected_and_rebuilt(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+def test_corrupt_stage_output_is_detected_and_rebuilt(tiny_recipe, tiny_reference, tmp_path):
     wd = tmp_path / "w"
     shutil.copytree(tiny_reference[0], wd)
     pts = wd / "build" / "tiny-a" / "sfm" / "model" / "points3D.bin"
@@ -89,7 +82,7 @@ def test_corrupt_stage_output_is_detected_and_rebuilt(tiny_recipe, tiny_referenc
     assert differing(manifest(wd), tiny_reference[1]) == []
 
 
-def test_until_and_rerun_from(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+def test_until_and_rerun_from(tiny_recipe, tiny_reference, tmp_path):
     wd = tmp_path / "w"
     res = run_build(tiny_recipe, wd, until="sfm")
     assert list(res.stages) == ["frames", "sfm"]
@@ -108,13 +101,47 @@ def test_until_and_rerun_from(tiny_recipe, tiny_reference, tmp_path):  # noqa: F
         run_build(tiny_recipe, wd, until="mvs")
 
 
-def test_two_builders_are_refused(tiny_recipe, tmp_path):  # noqa: F811
+def test_two_builders_are_refused(tiny_recipe, tmp_path):
     wd = tmp_path / "w"
     with workdir_lock(wd):
         with pytest.raises(InputError, match=r"\.lock: the work folder is in use by another build \(pid \d+"):
             run_build(tiny_recipe, wd)
     with workdir_lock(wd):  # released again
         pass
+
+
+def test_stage_code_is_derived_from_imports(tiny_recipe, tmp_path, monkeypatch):
+    """A stage's key hashes the modules its module imports, transitively (lazy imports inside
+    functions too), found by walking the source: the dense stage reaches every uavid3d.mvs
+    module it runs and uavid3d.project. Editing one of them changes that stage's key and not
+    the key of a stage that does not import it."""
+    from pathlib import Path
+
+    from uavid3d import records
+    from uavid3d.builder.pipeline import STAGES, Build
+
+    dense = set(STAGES["dense"].modules())
+    mvs = {f"uavid3d.mvs.{m}" for m in ("stage", "colmap_io", "views", "dense", "cpu", "cuda", "qa",
+                                        "planesweep", "geometry")}  # fmt: skip
+    assert mvs | {"uavid3d.builder.dense", "uavid3d.project"} <= dense
+    assert "uavid3d.builder.publish" not in dense and "uavid3d.synth" not in dense
+    assert "uavid3d.builder.sparse" in STAGES["publish"].modules()  # a lazy import in a function
+
+    # A copy of the package: edit a module there and see which keys move.
+    pkg = tmp_path / "uavid3d"
+    shutil.copytree(Path(records.__file__).parent, pkg, ignore=shutil.ignore_patterns("__pycache__"))
+    monkeypatch.setattr(records, "_PACKAGE", pkg)
+    monkeypatch.setattr(records, "_CODE_CACHE", {})
+    build = Build(tiny_recipe, tmp_path / "w", LocalExecutor(), KillHook(""))
+
+    def codes():
+        records._CODE_CACHE.clear()
+        return {n: build.key(STAGES[n], {})["code"] for n in ("frames", "dense")}
+
+    before = codes()
+    (pkg / "mvs" / "views.py").write_text((pkg / "mvs" / "views.py").read_text() + "\n# edited\n")
+    after = codes()
+    assert after["dense"] != before["dense"] and after["frames"] == before["frames"]
 
 
 def test_kill_hook_parses_points():
@@ -125,7 +152,7 @@ def test_kill_hook_parses_points():
     assert KillHook("").stage == ""
 
 
-def test_killed_builds_resume_to_the_same_manifest(tiny_world, tiny_reference, tmp_path):  # noqa: F811
+def test_killed_builds_resume_to_the_same_manifest(tiny_world, tiny_reference, tmp_path):
     """SIGKILL at points inside and between stages, each time restarting the same build; the
     final MANIFEST equals the uninterrupted build's, and nothing partial is ever published."""
     wd = tmp_path / "w"
@@ -148,7 +175,7 @@ def test_killed_builds_resume_to_the_same_manifest(tiny_world, tiny_reference, t
 
 
 @pytest.mark.slow
-def test_dask_local_cluster_gives_the_same_manifest(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+def test_dask_local_cluster_gives_the_same_manifest(tiny_recipe, tiny_reference, tmp_path):
     from distributed import Client, LocalCluster
 
     with LocalCluster(n_workers=1, threads_per_worker=2, processes=False, protocol="tcp", host="127.0.0.1",
@@ -161,7 +188,7 @@ def test_dask_local_cluster_gives_the_same_manifest(tiny_recipe, tiny_reference,
 
 
 @pytest.mark.slow
-def test_dask_scheduler_address_and_process_pool(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+def test_dask_scheduler_address_and_process_pool(tiny_recipe, tiny_reference, tmp_path):
     from distributed import LocalCluster
 
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -173,7 +200,7 @@ def test_dask_scheduler_address_and_process_pool(tiny_recipe, tiny_reference, tm
     assert differing(manifest(tmp_path / "proc"), tiny_reference[1]) == []
 
 
-def test_dense_stage_feeds_publish(tiny_reference):  # noqa: F811
+def test_dense_stage_feeds_publish(tiny_reference):
     """The real dense stage (CPU plane sweep) runs between sparse and publish; frames of kind
     dense carry its labels, the others the sparse ones; the QA report names the back-end and
     holds the LiDAR roof check."""
@@ -207,7 +234,7 @@ def test_dense_stage_feeds_publish(tiny_reference):  # noqa: F811
             assert (got > 0).mean() > 3 * max(1e-9, (np.load(build / "sparse" / "depth" / f"{f.frame_id}.npy") > 0).mean())
 
 
-def test_dense_preset_none_keeps_sparse_labels(tiny_recipe, tiny_reference, tmp_path):  # noqa: F811
+def test_dense_preset_none_keeps_sparse_labels(tiny_recipe, tiny_reference, tmp_path):
     import copy
 
     r = copy.deepcopy(tiny_recipe)
@@ -219,7 +246,7 @@ def test_dense_preset_none_keeps_sparse_labels(tiny_recipe, tiny_reference, tmp_
     assert json.loads((scene.dir / "qa" / "report.json").read_text())["dense"] is None
 
 
-def test_failed_work_exits_1_with_one_line(tiny_world, tmp_path):  # noqa: F811
+def test_failed_work_exits_1_with_one_line(tiny_world, tmp_path):
     """Frames without texture: SfM finds no model; the CLI says so in one line (no traceback)
     and exits 1 (work failed), not 2 (bad input); nothing is published."""
     import cv2
@@ -235,3 +262,20 @@ def test_failed_work_exits_1_with_one_line(tiny_world, tmp_path):  # noqa: F811
     assert last.startswith("uavid3d build: tiny-b: failed:") and "no features" in last, r.stderr[-2000:]
     assert "Traceback" not in r.stderr
     assert not (wd / "dataset" / "tiny-b").exists()
+
+
+def test_check_build_command_reports_the_build_against_truth(tiny_world, tiny_reference, capsys):
+    """`uavid3d check build BUILT GT` prints compare_to_gt's figures; registration agrees with
+    the published QA report and the GT scene's own frame count."""
+    from uavid3d.cli import main
+    from uavid3d.perf.compare import compare_to_gt
+
+    built, gt = tiny_reference[0] / "dataset" / "tiny-a", tiny_world / "gt" / "tiny-a"
+    capsys.readouterr()
+    assert main(["check", "build", str(built), str(gt)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out == json.loads(json.dumps(compare_to_gt(built, gt)))
+    qa = json.loads((built / "qa" / "report.json").read_text())
+    assert out["built_frames"] == qa["frames"]["registered"]
+    assert out["gt_frames"] == len(read_scene(gt).frames)
+    assert out["registered_fraction"] == out["built_frames"] / out["gt_frames"]

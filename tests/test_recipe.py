@@ -10,17 +10,11 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from test_build_support import REPO, TINY_RECIPE, tiny_world  # noqa: F401 (fixture)
+from test_build_support import REPO, TINY_RECIPE
 
+from uavid3d.builder.inputs import check_inputs, require_inputs
 from uavid3d.builder.pipeline import run_build
-from uavid3d.builder.recipe import (
-    RecipeError,
-    check_inputs,
-    load_recipe,
-    load_recipes,
-    parse_recipe,
-    require_inputs,
-)
+from uavid3d.builder.recipe import RecipeError, load_recipe, load_recipes, parse_recipe
 from uavid3d.errors import InputError
 
 MINIMAL = {
@@ -110,7 +104,7 @@ def test_inputs_resolve_against_recipe_and_override(tmp_path):
     assert r.inputs_dir == tmp_path.resolve()
 
 
-def test_tiny_recipe_inputs_ok(tiny_world):  # noqa: F811
+def test_tiny_recipe_inputs_ok(tiny_world):
     for r in load_recipes(TINY_RECIPE, inputs=tiny_world):
         assert check_inputs(r) == []
 
@@ -126,7 +120,7 @@ def _build_error(recipe) -> str:
     return str(e.value)
 
 
-def test_bad_inputs_each_name_the_file(tiny_world, tmp_path):  # noqa: F811
+def test_bad_inputs_each_name_the_file(tiny_world, tmp_path):
     w = _copy_world(tiny_world, tmp_path / "w")
     rec = lambda: load_recipe(TINY_RECIPE, inputs=w, scene="tiny-a")  # noqa: E731
 
@@ -167,7 +161,7 @@ def test_bad_inputs_each_name_the_file(tiny_world, tmp_path):  # noqa: F811
     require_inputs(rec())  # all restored
 
 
-def test_require_inputs_counts_further_problems(tiny_world, tmp_path):  # noqa: F811
+def test_require_inputs_counts_further_problems(tiny_world, tmp_path):
     w = _copy_world(tiny_world, tmp_path / "w")
     shutil.rmtree(w / "sequences")
     with pytest.raises(RecipeError, match=r"sequence folder not found .*\(and 1 more problems"):

@@ -1,4 +1,6 @@
-"""Small helpers shared by the build stages."""
+"""Small helpers shared by the build stages: their errors, image listing, the native-log
+redirect, model statistics. (Kept free of the recipe parser, so that a stage's key does not
+hash the parser and every preset table it checks against.)"""
 
 from __future__ import annotations
 
@@ -7,30 +9,45 @@ import os
 import sys
 from pathlib import Path
 
-from ..errors import UavidError
+from ..errors import InputError, UavidError
 
-__all__ = ["BuildError", "native_log", "tool_versions", "colmap_reconstruction_stats"]
+__all__ = ["BuildError", "RecipeError", "TOOLS", "IMAGE_EXTENSIONS", "list_images", "image_size", "native_log",
+           "colmap_reconstruction_stats"]  # fmt: skip
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
 
 class BuildError(UavidError):
     """A stage ran on valid inputs but could not do its work (e.g. COLMAP reconstructed
     nothing); the message says what failed and where its log is. CLI exit code 1."""
 
+
+class RecipeError(InputError):
+    """A recipe is malformed, or an input it names is missing or unreadable."""
+
+
+# The libraries whose output lands in a stage's files (their versions are part of its key).
 TOOLS = ("numpy", "pycolmap", "open3d-cpu", "open3d", "laspy", "lazrs", "opencv-python-headless",
          "opencv-python", "pyproj", "scipy", "matplotlib")  # fmt: skip
 
 
-def tool_versions() -> dict[str, str]:
-    """Versions of the libraries whose output lands in a stage's files (part of its record)."""
-    from importlib import metadata
+def list_images(folder: Path) -> list[Path]:
+    """Image files of a folder, sorted by name (hidden files skipped)."""
+    return sorted(
+        p for p in folder.iterdir()
+        if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".") and p.is_file()
+    )  # fmt: skip
 
-    out = {}
-    for dist in TOOLS:
-        try:
-            out[dist] = metadata.version(dist)
-        except metadata.PackageNotFoundError:
-            pass
-    return out
+
+def image_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the file header, without decoding the pixels."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except (UnidentifiedImageError, OSError) as e:
+        raise RecipeError(f"{path}: not a readable image ({e})") from None
 
 
 @contextlib.contextmanager

@@ -69,16 +69,64 @@ def _workspace(ws: Path, model_dir: Path, image_dir: Path) -> Path:
     return ws
 
 
+def _lidar(recipe, geo: dict) -> tuple[list[Path], list[float]]:
+    """The recipe's LiDAR files for the roof check and the shift to subtract from them."""
+    shift = geo["global_shift"]
+    lid = recipe.georef.lidar
+    if lid is None or recipe.georef.preset == "none":
+        return [], shift
+    # read_lidar_points subtracts the shift; the LiDAR's height offset is added like georeg does.
+    return recipe.resolve_glob(lid.files), [shift[0], shift[1], shift[2] - float(lid.height_offset_m or 0.0)]
+
+
+def _run_mvs(conf: dict, ws: Path, out: Path, names: list[str], lidar, shift, masks, log: Path, checkpoint) -> None:
+    """:func:`uavid3d.mvs.stage.main` with COLMAP's output in ``log`` and a progress bar."""
+    from tqdm.auto import tqdm
+
+    from ..mvs.stage import main as mvs_main
+    from .common import native_log
+
+    with native_log(log) as err, tqdm(total=len(names), desc="dense MVS", unit="frame", leave=False,
+                                      disable=None, dynamic_ncols=True, file=err) as bar:  # fmt: skip
+
+        def tick():
+            bar.update(1)
+            if checkpoint is not None:
+                checkpoint()
+
+        mvs_main(conf, ws, out, frames=names, lidar=lidar, lidar_shift=shift, masks=masks, checkpoint=tick)
+
+
+def _drop_intermediate(out: Path, ws: Path) -> None:
+    # COLMAP's per-frame depth and normal maps (~10 MB a frame at 512x1024) are only
+    # needed while the stage runs (and to resume it).
+    for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
+        shutil.rmtree(out / "mvs" / "stereo" / sub, ignore_errors=True)
+    # Links to the images with absolute paths: stale once the work folder moves.
+    for link in (out / "mvs" / "images", ws / "images"):
+        if link.is_symlink():
+            link.unlink()
+
+
+def _summary(out: Path, say) -> dict:
+    qa = json.loads((out / "qa.json").read_text())
+    roof = (qa.get("lidar_roof_check") or {}).get("point_to_surface")
+    if roof and roof.get("median") is not None:
+        say(f"LiDAR roof check: median {roof['median']:.3f} m, mean {roof['mean']:.3f} m, "
+            f"p80 {roof['p80']:.3f} m")  # fmt: skip
+    say(f"labels on {qa['mean_labelled']:.1%} of the pixels on average, "
+        f"{qa['times_s']['mvs_per_frame']:.1f} s per frame MVS")  # fmt: skip
+    return {"backend": qa["backend"], "frames": qa["n_frames"], "mean_labelled": qa["mean_labelled"],
+            "cloud_points": qa["n_cloud_points"], "lidar_roof_check": roof}  # fmt: skip
+
+
 def main(recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, out: Path, *, checkpoint=None,
          progress=None, log_dir: Path | None = None) -> dict:  # fmt: skip
     """Run MVS for the dense frames of ``recipe`` into ``out``; returns a summary (back-end,
     frames, coverage, roof check). COLMAP's own log (fusion, PatchMatch) goes to
     ``log_dir/colmap.log``."""
     import pycolmap
-    from tqdm.auto import tqdm
 
-    from ..mvs.stage import main as mvs_main
-    from .common import native_log
     from .frames import read_frames_json
 
     out = Path(out)
@@ -98,40 +146,11 @@ def main(recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, out: Path, *
         return {"backend": conf["backend"], "frames": 0}
     image_dir = Path(sfm_dir if sfm["image_dir"] == "sfm" else frames_dir) / "images"
     ws = _workspace(out / ".workspace", Path(georeg_dir) / "model", image_dir)
-    lidar, shift = [], geo["global_shift"]
-    lid = recipe.georef.lidar
-    if lid is not None and recipe.georef.preset != "none":
-        lidar = recipe.resolve_glob(lid.files)
-        # read_lidar_points subtracts the shift; the LiDAR's height offset is added like georeg does.
-        shift = [shift[0], shift[1], shift[2] - float(lid.height_offset_m or 0.0)]
+    lidar, shift = _lidar(recipe, geo)
     masks = Path(frames_dir) / "masks"  # the recipe's masks as the frames stage resized them
     masks = masks if masks.is_dir() else None
     say(f"back-end {conf['backend']} on {len(names)} dense frames ({len(registered)} posed views)")
-    log = Path(log_dir or out) / "colmap.log"
-    with native_log(log) as err, tqdm(total=len(names), desc="dense MVS", unit="frame", leave=False,
-                                      disable=None, dynamic_ncols=True, file=err) as bar:  # fmt: skip
-
-        def tick():
-            bar.update(1)
-            if checkpoint is not None:
-                checkpoint()
-
-        mvs_main(conf, ws, out, frames=names, lidar=lidar, lidar_shift=shift, masks=masks, checkpoint=tick)
-    if not conf.get("keep_intermediate", False):
-        # COLMAP's per-frame depth and normal maps (~10 MB a frame at 512x1024) are only
-        # needed while the stage runs (and to resume it).
-        for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
-            shutil.rmtree(out / "mvs" / "stereo" / sub, ignore_errors=True)
-        # Links to the images with absolute paths: stale once the work folder moves.
-        for link in (out / "mvs" / "images", ws / "images"):
-            if link.is_symlink():
-                link.unlink()
-    qa = json.loads((out / "qa.json").read_text())
-    roof = (qa.get("lidar_roof_check") or {}).get("point_to_surface")
-    if roof and roof.get("median") is not None:
-        say(f"LiDAR roof check: median {roof['median']:.3f} m, mean {roof['mean']:.3f} m, "
-            f"p80 {roof['p80']:.3f} m")  # fmt: skip
-    say(f"labels on {qa['mean_labelled']:.1%} of the pixels on average, "
-        f"{qa['times_s']['mvs_per_frame']:.1f} s per frame MVS")  # fmt: skip
-    return {"backend": qa["backend"], "frames": qa["n_frames"], "mean_labelled": qa["mean_labelled"],
-            "cloud_points": qa["n_cloud_points"], "lidar_roof_check": roof}  # fmt: skip
+    _run_mvs(conf, ws, out, names, lidar, shift, masks, Path(log_dir or out) / "colmap.log", checkpoint)
+    if not conf["keep_intermediate"]:
+        _drop_intermediate(out, ws)
+    return _summary(out, say)

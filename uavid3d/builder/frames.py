@@ -29,12 +29,16 @@ import functools
 import json
 import re
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from ..camera import Camera
 from ..store import FrameRecord, atomic_write_bytes, atomic_write_json
-from .recipe import Recipe, RecipeError, image_size, list_images
+from .common import RecipeError, image_size, list_images
+
+if TYPE_CHECKING:  # type hints only: the stage does not run the recipe parser
+    from .recipe import Recipe
 
 __all__ = ["confs", "main", "plan_frames", "read_frames_json", "CAMERA_MODEL_PARAMS"]
 
@@ -294,6 +298,72 @@ def mask_task(src: str, dst: str, out_hw) -> str:
 
 
 # -- the stage -------------------------------------------------------------------------------
+def _sequence_info(recipe: Recipe, seq, sw: int, sh: int, fps) -> tuple[dict, tuple[int, int], str | None]:
+    """(frames.json entry, output (H, W), source camera as JSON or None) of a sequence:
+    undistorted PINHOLE at the output size when calibrated, else the source at the output width
+    (aspect ratio kept for self-calibration: square pixels)."""
+    H, W = recipe.frames.size
+    cam = _source_camera(recipe, sw, sh)
+    if cam is not None:
+        import pycolmap
+
+        und = pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(), cam)
+        K = Camera.from_params(und.focal_length_x, und.focal_length_y, und.principal_point_x,
+                               und.principal_point_y, und.width, und.height).resize(W, H)  # fmt: skip
+        out_hw = (H, W)
+        cam_json = json.dumps(_camera_json(cam), sort_keys=True)
+        info = {"calibrated": True, "source_camera": _camera_json(cam),
+                "camera": {"model": "PINHOLE", "width": W, "height": H, "params": list(K.params())}}  # fmt: skip
+    else:
+        out_hw = (max(16, int(round(W * sh / sw))), W)
+        cam_json = None
+        info = {"calibrated": False, "source_camera": None, "camera": None}
+    info.update({
+        "source_size": [sw, sh], "source_fps": fps, "image_size": list(out_hw),
+        "scale": [out_hw[1] / sw, out_hw[0] / sh],
+        "source": seq.images if seq.images is not None else seq.video,
+    })  # fmt: skip
+    return info, out_hw, cam_json
+
+
+def _mask_tasks(recipe: Recipe, seq, fl: list[dict], from_files: bool, out: Path) -> list[tuple]:
+    """Resize tasks of the sequence's masks (the frames that have one get ``mask``)."""
+    mdir = recipe.resolve(recipe.masks.format(sequence=seq.name))
+    tasks = []
+    for f in fl:
+        src_name = Path(f["source"].split("#")[0]).stem if from_files else f"{f['index']:06d}"
+        cands = [mdir / f"{src_name}{e}" for e in (".png", ".jpg", ".png.png")]
+        hit = next((c for c in cands if c.exists()), None)
+        if hit is not None:
+            f["mask"] = f"masks/{seq.name}/{f['frame_id']}.png"
+            tasks.append((str(hit), str(out / f["mask"]), tuple(recipe.frames.size)))
+    return tasks
+
+
+def _plan_tasks(recipe: Recipe, frames: list[dict], conf: dict, out: Path) -> tuple[dict, list, list, list]:
+    """(sequence infos, image tasks, video tasks, mask tasks) of the planned frames."""
+    by_seq: dict[str, list[dict]] = {}
+    for f in frames:
+        by_seq.setdefault(f["sequence"], []).append(f)
+    seq_info = {}
+    tasks_img, tasks_vid, tasks_mask = [], [], []
+    for seq in recipe.sequences:
+        idx, files, fps, (sw, sh) = _source_frames(recipe, seq)
+        seq_info[seq.name], out_hw, cam_json = _sequence_info(recipe, seq, sw, sh, fps)
+        fl = by_seq.get(seq.name, [])
+        args = (cam_json, out_hw, conf["interpolation"], int(conf["png_compression"]))
+        if files is not None:
+            pos = {i: k for k, i in enumerate(idx)}
+            for f in fl:
+                tasks_img.append((files[pos[f["index"]]], str(out / f["image"]), (sw, sh), *args))
+        else:
+            tasks_vid.append((str(recipe.resolve(seq.video)), [f["index"] for f in fl],
+                              [str(out / f["image"]) for f in fl], *args))  # fmt: skip
+        if recipe.masks is not None:
+            tasks_mask += _mask_tasks(recipe, seq, fl, files is not None, out)
+    return seq_info, tasks_img, tasks_vid, tasks_mask
+
+
 def main(conf: dict, recipe: Recipe, out: Path, overwrite: bool = False, *, executor=None,
          checkpoint=None) -> Path:  # fmt: skip
     """Write ``out/images/...`` and ``out/frames.json``; returns ``out/frames.json``.
@@ -314,60 +384,13 @@ def main(conf: dict, recipe: Recipe, out: Path, overwrite: bool = False, *, exec
         shutil.rmtree(out / "images", ignore_errors=True)
         shutil.rmtree(out / "masks", ignore_errors=True)
     executor = executor or LocalExecutor()
-    H, W = recipe.frames.size
     frames = plan_frames(recipe)
-    by_seq: dict[str, list[dict]] = {}
-    for f in frames:
-        by_seq.setdefault(f["sequence"], []).append(f)
-    seq_info = {}
-    tasks_img, tasks_vid, tasks_mask = [], [], []
-    for seq in recipe.sequences:
-        idx, files, fps, (sw, sh) = _source_frames(recipe, seq)
-        cam = _source_camera(recipe, sw, sh)
-        if cam is not None:
-            import pycolmap
-
-            und = pycolmap.undistort_camera(pycolmap.UndistortCameraOptions(), cam)
-            K = Camera.from_params(und.focal_length_x, und.focal_length_y, und.principal_point_x,
-                                   und.principal_point_y, und.width, und.height).resize(W, H)  # fmt: skip
-            out_hw = (H, W)
-            cam_json = json.dumps(_camera_json(cam), sort_keys=True)
-            info = {"calibrated": True, "source_camera": _camera_json(cam),
-                    "camera": {"model": "PINHOLE", "width": W, "height": H, "params": list(K.params())}}  # fmt: skip
-        else:
-            # Keep the aspect ratio for self-calibration (square pixels).
-            out_hw = (max(16, int(round(W * sh / sw))), W)
-            cam_json = None
-            info = {"calibrated": False, "source_camera": None, "camera": None}
-        info.update({
-            "source_size": [sw, sh], "source_fps": fps, "image_size": list(out_hw),
-            "scale": [out_hw[1] / sw, out_hw[0] / sh],
-            "source": seq.images if seq.images is not None else seq.video,
-        })  # fmt: skip
-        seq_info[seq.name] = info
-        fl = by_seq.get(seq.name, [])
-        args = (cam_json, out_hw, conf["interpolation"], int(conf["png_compression"]))
-        if files is not None:
-            pos = {i: k for k, i in enumerate(idx)}
-            for f in fl:
-                tasks_img.append((files[pos[f["index"]]], str(out / f["image"]), (sw, sh), *args))
-        else:
-            tasks_vid.append((str(recipe.resolve(seq.video)), [f["index"] for f in fl],
-                              [str(out / f["image"]) for f in fl], *args))  # fmt: skip
-        if recipe.masks is not None:
-            mdir = recipe.resolve(recipe.masks.format(sequence=seq.name))
-            for f in fl:
-                src_name = Path(f["source"].split("#")[0]).stem if files is not None else f"{f['index']:06d}"
-                cands = [mdir / f"{src_name}{e}" for e in (".png", ".jpg", ".png.png")]
-                hit = next((c for c in cands if c.exists()), None)
-                if hit is not None:
-                    f["mask"] = f"masks/{seq.name}/{f['frame_id']}.png"
-                    tasks_mask.append((str(hit), str(out / f["mask"]), (H, W)))
+    seq_info, tasks_img, tasks_vid, tasks_mask = _plan_tasks(recipe, frames, conf, out)
     done = lambda i, r: checkpoint() if checkpoint else None  # noqa: E731
     executor.run_all(image_task, tasks_img, desc="frames", on_done=done)
     executor.run_all(video_task, tasks_vid, desc="frames (videos)", on_done=done)
     executor.run_all(mask_task, tasks_mask, desc="masks", on_done=done)
-    atomic_write_json(index_path, {"size": [H, W], "sequences": seq_info, "frames": frames})
+    atomic_write_json(index_path, {"size": list(recipe.frames.size), "sequences": seq_info, "frames": frames})
     return index_path
 
 

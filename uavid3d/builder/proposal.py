@@ -26,7 +26,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from .recipe import IMAGE_EXTENSIONS, RecipeError, _read_yaml, dump_recipe, list_images
+from .common import IMAGE_EXTENSIONS, RecipeError, list_images
+from .recipe import _read_yaml, dump_recipe
 
 __all__ = ["propose", "find_sequences", "Proposal"]
 

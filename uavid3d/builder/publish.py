@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -94,14 +95,136 @@ def _plot(hist: dict, path: Path, title: str) -> None:
     atomic_write_bytes(path, buf.getvalue())
 
 
+def _sources(recipe) -> dict:
+    """The scene's inputs as the recipe names them (relative): no absolute paths in published
+    files."""
+    g = recipe.georef
+    return {
+        "sequences": {s.name: s.images or s.video for s in recipe.sequences},
+        "lidar": None if g.lidar is None else {"files": g.lidar.files, "vertical_datum": g.lidar.vertical_datum or recipe.location.vertical_datum, "classes": g.lidar.classes},
+        "gcp": None if g.gcp is None else {"file": g.gcp.file},
+        "flightlog": None if g.flightlog is None else {"files": g.flightlog.files, "crs": g.flightlog.crs},
+        "gdem": None if recipe.gdem is None else {"files": recipe.gdem.files, "vertical_datum": recipe.gdem.vertical_datum},
+        "recipe": recipe.path.name if recipe.path else None,
+        "builder": f"uavid3d {__version__}",
+    }  # fmt: skip
+
+
+def _scene_meta(recipe, conf: dict, geo: dict, size, sources: dict) -> SceneMeta:
+    return SceneMeta(
+        scene_id=recipe.scene, crs=recipe.location.crs, global_shift=tuple(geo["global_shift"]),
+        vertical_datum=recipe.location.vertical_datum, depth_range=tuple(recipe.depth_range),
+        image_size=tuple(size), depth_format=conf["depth_format"], depth_scale=float(conf["depth_scale"]),
+        sources=sources,
+        extra={"protocol_version": PROTOCOL_VERSION, "sim3": geo.get("sim3")},
+    )  # fmt: skip
+
+
+def _depth_source(f: dict, iname: str, sparse_dir: Path, dense_dir: Path | None) -> tuple[Path, str]:
+    """(depth file, kind) of a frame: the dense label where the frame is dense and the dense
+    stage made one, else the sparse label."""
+    if dense_dir is not None and f["kind"] == "dense":
+        # depth/<frame_id>.npy, or depth/<image name without extension>.npy (the MVS
+        # workspace's naming: depth/<sequence>/<frame_id>.npy)
+        for cand in (Path(dense_dir) / "depth" / f"{f['frame_id']}.npy",
+                     Path(dense_dir) / "depth" / Path(iname).with_suffix(".npy")):  # fmt: skip
+            if cand.exists():
+                return cand, "dense"
+    return Path(sparse_dir) / "depth" / f"{f['frame_id']}.npy", "sparse"
+
+
+@dataclass
+class _Frames:
+    """The published frames: their records, copy tasks and QA rows; the unregistered ones."""
+
+    records: list = field(default_factory=list)
+    tasks: list = field(default_factory=list)
+    rows: list = field(default_factory=list)
+    missing: list = field(default_factory=list)
+    dense_requested: int = 0
+
+
+def _plan_frames(frames_info: dict, rec, geo: dict, img_root: Path, sparse_dir: Path, dense_dir, out: Path,
+                 conf: dict) -> _Frames:  # fmt: skip
+    from ..camera import from_pycolmap, pose_from_pycolmap
+    from ..store import FrameRecord
+
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    plan = _Frames()
+    for f in frames_info["frames"]:
+        iname = str(Path(f["image"]).relative_to("images"))
+        im = by_name.get(iname)
+        if im is None:
+            plan.missing.append(f["frame_id"])
+            continue
+        plan.dense_requested += f["kind"] == "dense"
+        dpath, kind = _depth_source(f, iname, sparse_dir, dense_dir)
+        agl = (geo.get("agl_m") or {}).get(iname)
+        plan.records.append(FrameRecord(f["frame_id"], f["sequence"], f["index"], kind,
+                                        from_pycolmap(rec.cameras[im.camera_id]), pose_from_pycolmap(im.cam_from_world()),
+                                        float("nan") if agl is None else float(agl)))  # fmt: skip
+        plan.tasks.append((str(img_root / iname), str(dpath), str(out), f["frame_id"], conf["depth_format"],
+                           float(conf["depth_scale"])))  # fmt: skip
+        plan.rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl})
+    return plan
+
+
+def _dense_qa(dense_dir: Path | None) -> dict | None:
+    if dense_dir is None or not (Path(dense_dir) / "qa.json").is_file():
+        return None
+    q = json.loads((Path(dense_dir) / "qa.json").read_text())
+    # Figures only, no timings: the published scene is a function of the inputs (per-frame
+    # coverage is in per_frame, from the published labels).
+    return {"backend": q["backend"], "frames": q["n_frames"], "fused_points": q["n_fused_points"],
+            "cloud_points": q["n_cloud_points"], "mean_labelled": q["mean_labelled"],
+            "lidar_roof_check": q.get("lidar_roof_check")}  # fmt: skip
+
+
+def _labels(records: list, dense_qa: dict | None) -> dict:
+    n_dense = sum(r.kind == "dense" for r in records)
+    labels = {"dense": n_dense, "sparse": len(records) - n_dense,
+              "sparse_from": "SfM points, occlusion-aware projection"}  # fmt: skip
+    if dense_qa is not None:
+        labels["dense_from"] = (f"multi-view stereo ({dense_qa['backend']}), fused and cleaned "
+                                "cloud, occlusion-aware projection")  # fmt: skip
+    return labels
+
+
+def _add_gdem(writer: SceneWriter, recipe, sources: dict) -> None:
+    """The DEM travels with the scene (in the manifest), so TanDepth finds it wherever the
+    dataset is copied; sources name it relative to the scene folder."""
+    if recipe.gdem is None:
+        return
+    names = []
+    for dem in recipe.resolve_glob(recipe.gdem.files):
+        writer.add_file(f"gdem/{dem.name}", dem.read_bytes())
+        names.append(f"gdem/{dem.name}")
+    sources["gdem"] = {"files": names, "vertical_datum": recipe.gdem.vertical_datum,
+                       "vertical_offset_m": recipe.gdem.vertical_offset_m}  # fmt: skip
+
+
+def _report(recipe, frames_info: dict, plan: _Frames, sfm: dict, geo: dict, sparse: dict, dense_qa, hist) -> dict:
+    n, rows = len(frames_info["frames"]), plan.rows
+    return {
+        "scene": recipe.scene,
+        "frames": {"total": n, "registered": n - len(plan.missing), "registered_fraction": (n - len(plan.missing)) / max(1, n),
+                   "unregistered": plan.missing, "dense_requested": plan.dense_requested,
+                   "dense_labelled": sum(r["kind"] == "dense" for r in rows)},
+        "sfm": {"kept": sfm["kept"], "models": sfm["models"], "preset": sfm["conf"]},
+        "georef": {k: geo.get(k) for k in ("init", "icp", "residuals", "sor", "sim3", "warnings")},
+        "sparse": {"points": sparse["points"], "filters": sparse["conf"]},
+        "dense": dense_qa,
+        "per_frame": rows,
+        "histograms": hist,
+    }  # fmt: skip
+
+
 def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, sparse_dir: Path,
          out: Path, overwrite: bool = False, *, dense_dir: Path | None = None, executor=None,
          checkpoint=None) -> Path:  # fmt: skip
     """Write the scene into ``out`` (the scene folder itself); returns ``out/MANIFEST.json``."""
     import pycolmap
 
-    from ..camera import from_pycolmap, pose_from_pycolmap
-    from ..store import FrameRecord
     from .executor import LocalExecutor
     from .frames import read_frames_json
     from .sparse import read_sparse_json
@@ -116,104 +239,28 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
     geo = json.loads((Path(georeg_dir) / "georeg.json").read_text())
     sparse = read_sparse_json(sparse_dir)
     rec = pycolmap.Reconstruction(str(Path(georeg_dir) / "model"))
-    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    H, W = frames_info["size"]
     img_root = Path(sfm_dir if sfm["image_dir"] == "sfm" else frames_dir) / "images"
-
-    g = recipe.georef
-    sources = {
-        # inputs as the recipe names them (relative): no absolute paths in published files
-        "sequences": {s.name: s.images or s.video for s in recipe.sequences},
-        "lidar": None if g.lidar is None else {"files": g.lidar.files, "vertical_datum": g.lidar.vertical_datum or recipe.location.vertical_datum, "classes": g.lidar.classes},
-        "gcp": None if g.gcp is None else {"file": g.gcp.file},
-        "flightlog": None if g.flightlog is None else {"files": g.flightlog.files, "crs": g.flightlog.crs},
-        "gdem": None if recipe.gdem is None else {"files": recipe.gdem.files, "vertical_datum": recipe.gdem.vertical_datum},
-        "recipe": recipe.path.name if recipe.path else None,
-        "builder": f"uavid3d {__version__}",
-    }  # fmt: skip
-    meta = SceneMeta(
-        scene_id=recipe.scene, crs=recipe.location.crs, global_shift=tuple(geo["global_shift"]),
-        vertical_datum=recipe.location.vertical_datum, depth_range=tuple(recipe.depth_range),
-        image_size=(H, W), depth_format=conf["depth_format"], depth_scale=float(conf["depth_scale"]),
-        sources=sources,
-        extra={"protocol_version": PROTOCOL_VERSION, "sim3": geo.get("sim3")},
-    )  # fmt: skip
-    staging_root = out.parent
-    writer = SceneWriter(staging_root, meta)
+    sources = _sources(recipe)
+    meta = _scene_meta(recipe, conf, geo, frames_info["size"], sources)
+    writer = SceneWriter(out.parent, meta)  # staged beside the scene folder, renamed by the runner
     if writer.dir != out:
         raise ValueError(f"publish: output folder must be named after the scene ({recipe.scene})")
-    tasks, records, rows, missing = [], [], [], []
-    n_dense_req = 0
-    for f in frames_info["frames"]:
-        iname = str(Path(f["image"]).relative_to("images"))
-        im = by_name.get(iname)
-        if im is None:
-            missing.append(f["frame_id"])
-            continue
-        n_dense_req += f["kind"] == "dense"
-        dpath = None
-        kind = "sparse"
-        if dense_dir is not None and f["kind"] == "dense":
-            # depth/<frame_id>.npy, or depth/<image name without extension>.npy (the MVS
-            # workspace's naming: depth/<sequence>/<frame_id>.npy)
-            for cand in (Path(dense_dir) / "depth" / f"{f['frame_id']}.npy",
-                         Path(dense_dir) / "depth" / Path(iname).with_suffix(".npy")):  # fmt: skip
-                if cand.exists():
-                    dpath, kind = cand, "dense"
-                    break
-        dpath = dpath or Path(sparse_dir) / "depth" / f"{f['frame_id']}.npy"
-        agl = (geo.get("agl_m") or {}).get(iname)
-        records.append(FrameRecord(f["frame_id"], f["sequence"], f["index"], kind,
-                                   from_pycolmap(rec.cameras[im.camera_id]), pose_from_pycolmap(im.cam_from_world()),
-                                   float("nan") if agl is None else float(agl)))  # fmt: skip
-        tasks.append((str(img_root / iname), str(dpath), str(out), f["frame_id"], conf["depth_format"], float(conf["depth_scale"])))
-        rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl})
-    n_dense = sum(r.kind == "dense" for r in records)
-    dense_qa = None
-    if dense_dir is not None and (Path(dense_dir) / "qa.json").is_file():
-        q = json.loads((Path(dense_dir) / "qa.json").read_text())
-        # Figures only, no timings: the published scene is a function of the inputs (per-frame
-        # coverage is in per_frame, from the published labels).
-        dense_qa = {"backend": q["backend"], "frames": q["n_frames"], "fused_points": q["n_fused_points"],
-                    "cloud_points": q["n_cloud_points"], "mean_labelled": q["mean_labelled"],
-                    "lidar_roof_check": q.get("lidar_roof_check")}  # fmt: skip
-    meta.extra["labels"] = {"dense": n_dense, "sparse": len(records) - n_dense,
-                            "sparse_from": "SfM points, occlusion-aware projection"}  # fmt: skip
-    if dense_qa is not None:
-        meta.extra["labels"]["dense_from"] = (f"multi-view stereo ({dense_qa['backend']}), fused and cleaned "
-                                              "cloud, occlusion-aware projection")  # fmt: skip
+    plan = _plan_frames(frames_info, rec, geo, img_root, sparse_dir, dense_dir, out, conf)
+    dense_qa = _dense_qa(dense_dir)
+    meta.extra["labels"] = _labels(plan.records, dense_qa)
     done = (lambda i, r: checkpoint()) if checkpoint else None
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)
-    for row, st in zip(rows, executor.run_all(publish_frame_task, tasks, desc="publish", on_done=done), strict=True):
+    for row, st in zip(plan.rows, executor.run_all(publish_frame_task, plan.tasks, desc="publish", on_done=done),
+                       strict=True):  # fmt: skip
         row.update(st)
-    for r in records:
+    for r in plan.records:
         writer.add_frame(r, None, None)
     for name in ("cameras.bin", "images.bin", "points3D.bin"):
         writer.add_file(f"colmap/{name}", (Path(georeg_dir) / "model" / name).read_bytes())
-    if recipe.gdem is not None:
-        # The DEM travels with the scene (in the manifest), so TanDepth finds it wherever the
-        # dataset is copied; sources name it relative to the scene folder.
-        names = []
-        for dem in recipe.resolve_glob(recipe.gdem.files):
-            writer.add_file(f"gdem/{dem.name}", dem.read_bytes())
-            names.append(f"gdem/{dem.name}")
-        sources["gdem"] = {"files": names, "vertical_datum": recipe.gdem.vertical_datum,
-                           "vertical_offset_m": recipe.gdem.vertical_offset_m}  # fmt: skip
-    hist = histograms(rows)
-    n = len(frames_info["frames"])
-    report = {
-        "scene": recipe.scene,
-        "frames": {"total": n, "registered": n - len(missing), "registered_fraction": (n - len(missing)) / max(1, n),
-                   "unregistered": missing, "dense_requested": n_dense_req,
-                   "dense_labelled": sum(r["kind"] == "dense" for r in rows)},
-        "sfm": {"kept": sfm["kept"], "models": sfm["models"], "preset": sfm["conf"]},
-        "georef": {k: geo.get(k) for k in ("init", "icp", "residuals", "sor", "sim3", "warnings")},
-        "sparse": {"points": sparse["points"], "filters": sparse["conf"]},
-        "dense": dense_qa,
-        "per_frame": rows,
-        "histograms": hist,
-    }  # fmt: skip
+    _add_gdem(writer, recipe, sources)
+    hist = histograms(plan.rows)
+    report = _report(recipe, frames_info, plan, sfm, geo, sparse, dense_qa, hist)
     writer.add_file("qa/report.json", (json.dumps(report, indent=2, sort_keys=True) + "\n").encode())
-    _plot(hist, out / "qa" / "histograms.png", f"{recipe.scene}: {len(rows)} frames")
+    _plot(hist, out / "qa" / "histograms.png", f"{recipe.scene}: {len(plan.rows)} frames")
     return writer.close()

@@ -41,25 +41,23 @@ synthetic presets: one scene per flight area)::
 
 Paths inside a recipe are relative to the inputs folder (``--inputs``, default the recipe's
 ``inputs:`` entry, itself relative to the recipe file). :func:`load_recipe` validates the
-structure; :func:`check_inputs` opens the inputs (folders, image headers, LAS headers, the GCP
-file's CRS line) and reports every problem naming the file.
+structure (:mod:`.validate`); :func:`.inputs.check_inputs` opens the inputs (folders, image
+headers, LAS headers, the GCP file's CRS line) and reports every problem naming the file.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import difflib
 import glob
-import re
-import types
-import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
 import yaml
 
-from ..errors import InputError
+from .common import RecipeError
+from .sparse import confs as _sparse_confs
+from .validate import FORMAT, check_semantics, section, suggest
 
 __all__ = [
     "RecipeError",
@@ -79,24 +77,15 @@ __all__ = [
     "load_recipes",
     "parse_recipe",
     "parse_recipes",
-    "check_inputs",
     "dump_recipe",
-    "IMAGE_EXTENSIONS",
-    "list_images",
 ]
 
-FORMAT = 1
-IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
-_ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
-
-
-class RecipeError(InputError):
-    """A recipe is malformed, or an input it names is missing or unreadable."""
+_SPARSE = _sparse_confs["default"]
 
 
 # -- schema ----------------------------------------------------------------------------------
-# Each section is a dataclass; the validator below reads the type hints, so the schema is the
-# dataclass itself (one place, no second description to keep in sync).
+# Each section is a dataclass; the validator (:mod:`.validate`) reads the type hints, so the
+# schema is the dataclass itself (one place, no second description to keep in sync).
 
 
 @dataclass
@@ -197,10 +186,11 @@ class GeorefSpec:
 
 @dataclass
 class SparseSpec:
-    min_track_length: int = 3
-    max_reproj_error: float = 1.5
-    window: list[int] = field(default_factory=lambda: [5, 7])
-    rel_threshold: float = 0.04
+    # Defaults: the sparse stage's own (uavid3d.builder.sparse.confs["default"]).
+    min_track_length: int = _SPARSE["min_track_length"]
+    max_reproj_error: float = _SPARSE["max_reproj_error"]
+    window: list[int] = field(default_factory=lambda: list(_SPARSE["window"]))
+    rel_threshold: float = _SPARSE["rel_threshold"]
 
 
 @dataclass
@@ -279,198 +269,14 @@ class Recipe:
         return str(self.path) if self.path else "<recipe>"
 
 
-# -- validation ------------------------------------------------------------------------------
-def _suggest(key: str, known) -> str:
-    close = difflib.get_close_matches(key, list(known), n=1, cutoff=0.6)
-    return f" (did you mean '{close[0]}'?)" if close else ""
-
-
-def _typename(tp) -> str:
-    origin = typing.get_origin(tp)
-    if origin is Literal:
-        return " or ".join(repr(a) for a in typing.get_args(tp))
-    if origin in (typing.Union, types.UnionType):
-        args = [a for a in typing.get_args(tp) if a is not type(None)]
-        return " or ".join(_typename(a) for a in args)
-    if origin is list:
-        return f"a list of {_typename(typing.get_args(tp)[0])}"
-    if dataclasses.is_dataclass(tp):
-        return "a mapping"
-    return {str: "a string", int: "an integer", float: "a number", bool: "true or false"}.get(
-        tp, getattr(tp, "__name__", str(tp))
-    )
-
-
-def _convert(value, tp, where: str, fname: str):
-    """Check ``value`` against the type hint ``tp``; return it converted. ``where`` is the
-    dotted key used in messages."""
-    origin = typing.get_origin(tp)
-    if tp is Any:
-        return value
-    if origin in (typing.Union, types.UnionType):
-        args = typing.get_args(tp)
-        if value is None and type(None) in args:
-            return None
-        errors = []
-        for a in args:
-            if a is type(None):
-                continue
-            try:
-                return _convert(value, a, where, fname)
-            except RecipeError as e:
-                errors.append(e)
-        if len(errors) == 1:
-            raise errors[0]
-        raise RecipeError(f"{fname}: '{where}' must be {_typename(tp)}, got {value!r}")
-    if origin is Literal:
-        if value not in typing.get_args(tp):
-            raise RecipeError(f"{fname}: '{where}' must be {_typename(tp)}, got {value!r}")
-        return value
-    if origin is list:
-        (inner,) = typing.get_args(tp)
-        if isinstance(value, (str, int, float)) and inner is str:
-            value = [value]  # a single path where a list is expected
-        if not isinstance(value, list):
-            raise RecipeError(f"{fname}: '{where}' must be {_typename(tp)}, got {value!r}")
-        return [_convert(v, inner, f"{where}[{i}]", fname) for i, v in enumerate(value)]
-    if dataclasses.is_dataclass(tp):
-        return _section(tp, value, where, fname)
-    if tp is bool:
-        if not isinstance(value, bool):
-            raise RecipeError(f"{fname}: '{where}' must be true or false, got {value!r}")
-        return value
-    if tp is int:
-        if isinstance(value, bool) or not isinstance(value, int):
-            raise RecipeError(f"{fname}: '{where}' must be an integer, got {value!r}")
-        return value
-    if tp is float:
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise RecipeError(f"{fname}: '{where}' must be a number, got {value!r}")
-        return float(value)
-    if tp is str:
-        if not isinstance(value, (str, int, float)) or isinstance(value, bool):
-            raise RecipeError(f"{fname}: '{where}' must be a string, got {value!r}")
-        return str(value)
-    raise TypeError(f"schema type {tp} not handled")  # a bug in the schema, not in the file
-
-
-def _section(cls, data, where: str, fname: str):
-    if not isinstance(data, dict):
-        raise RecipeError(f"{fname}: '{where or 'recipe'}' must be a mapping, got {data!r}")
-    hints = typing.get_type_hints(cls)
-    fields = {f.name: f for f in dataclasses.fields(cls) if f.name not in ("path", "inputs_dir")}
-    prefix = f"{where}." if where else ""
-    for key in data:
-        if key not in fields:
-            known = [prefix + k for k in fields]
-            raise RecipeError(
-                f"{fname}: unknown key '{prefix}{key}'" + _suggest(prefix + str(key), known)
-            )
-    kwargs = {}
-    for name, f in fields.items():
-        if name in data:
-            kwargs[name] = _convert(data[name], hints[name], prefix + name, fname)
-        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
-            raise RecipeError(f"{fname}: missing required key '{prefix}{name}'")
-    return cls(**kwargs)
-
-
-def _check_semantics(r: Recipe, fname: str) -> None:
-    def bad(key, msg):
-        raise RecipeError(f"{fname}: '{key}' {msg}")
-
-    if r.format != FORMAT:
-        bad("format", f"must be {FORMAT} (this uavid3d reads recipe format {FORMAT})")
-    if not _ID.match(r.scene):
-        bad("scene", f"must be letters, digits, '-', '_' or '.', got {r.scene!r}")
-    if not r.sequences:
-        bad("sequences", "must list at least one sequence")
-    names = set()
-    for i, s in enumerate(r.sequences):
-        key = f"sequences[{i}]"
-        if not _ID.match(s.name):
-            bad(f"{key}.name", f"must be letters, digits, '-', '_' or '.', got {s.name!r}")
-        if s.name in names:
-            bad(f"{key}.name", f"repeats sequence {s.name!r}")
-        names.add(s.name)
-        if (s.images is None) == (s.video is None):
-            bad(key, "needs exactly one of 'images' (a folder) or 'video' (a file)")
-        for k in ("sample_fps", "source_fps"):
-            v = getattr(s, k)
-            if v is not None and v <= 0:
-                bad(f"{key}.{k}", f"must be positive, got {v}")
-        if s.step is not None and s.step < 1:
-            bad(f"{key}.step", f"must be >= 1, got {s.step}")
-        if s.stop is not None and s.stop <= s.start:
-            bad(f"{key}.stop", f"must be greater than start ({s.start}), got {s.stop}")
-    if len(r.frames.size) != 2 or min(r.frames.size) < 16:
-        bad("frames.size", f"must be [height, width] in pixels, got {r.frames.size}")
-    if r.frames.dense_every < 0:
-        bad("frames.dense_every", f"must be >= 0, got {r.frames.dense_every}")
-    if len(r.depth_range) != 2 or not 0 <= r.depth_range[0] < r.depth_range[1]:
-        bad("depth_range", f"must be [min, max] metres with 0 <= min < max, got {r.depth_range}")
-    gs = r.location.global_shift
-    if gs != "auto" and not (
-        isinstance(gs, list) and len(gs) == 3 and all(isinstance(v, (int, float)) for v in gs)
-    ):
-        bad("location.global_shift", f"must be [x, y, z] or 'auto', got {gs!r}")
-    if r.camera is not None:
-        from .frames import CAMERA_MODEL_PARAMS
-
-        m = r.camera.model
-        if m not in CAMERA_MODEL_PARAMS:
-            bad("camera.model", f"must be one of {sorted(CAMERA_MODEL_PARAMS)}, got {m!r}")
-        if len(r.camera.params) != CAMERA_MODEL_PARAMS[m]:
-            bad("camera.params", f"{m} takes {CAMERA_MODEL_PARAMS[m]} values, got {len(r.camera.params)}")
-    from .georeg import PRESETS as GEOREG_PRESETS
-    from .sfm import PRESETS as SFM_PRESETS
-
-    if r.sfm.preset not in SFM_PRESETS:
-        bad("sfm.preset", f"must be one of {sorted(SFM_PRESETS)}, got {r.sfm.preset!r}" + _suggest(r.sfm.preset, SFM_PRESETS))
-    if r.georef.preset not in GEOREG_PRESETS:
-        bad("georef.preset", f"must be one of {sorted(GEOREG_PRESETS)}, got {r.georef.preset!r}" + _suggest(r.georef.preset, GEOREG_PRESETS))
-    from ..mvs.stage import CONFS as DENSE_CONFS
-
-    if r.dense.preset != "none" and r.dense.preset not in DENSE_CONFS:
-        known = [*sorted(DENSE_CONFS), "none"]
-        bad("dense.preset", f"must be one of {known}, got {r.dense.preset!r}" + _suggest(r.dense.preset, known))
-    for k in ("num_sources", "fusion_upsample", "num_threads"):
-        v = getattr(r.dense, k)
-        if v is not None and v < (0 if k == "num_threads" else 1):
-            bad(f"dense.{k}", f"must be >= {0 if k == 'num_threads' else 1}, got {v}")
-    g = r.georef
-    if g.flightlog is not None and "{sequence}" not in g.flightlog.files and len(r.sequences) > 1:
-        bad("georef.flightlog.files", "must contain '{sequence}' when the scene has several sequences")
-    if g.flightlog is not None and g.flightlog.vertical_datum != r.location.vertical_datum and g.flightlog.height_offset_m is None:
-        bad("georef.flightlog.height_offset_m",
-            f"is required: the flight log's heights are {g.flightlog.vertical_datum}, the scene's "
-            f"{r.location.vertical_datum} (give the geoid separation explicitly; no grid is guessed)")  # fmt: skip
-    for key, spec in (("georef.gcp", g.gcp), ("georef.lidar", g.lidar)):
-        if spec is not None and spec.vertical_datum not in (None, r.location.vertical_datum) and spec.height_offset_m == 0.0:
-            bad(f"{key}.height_offset_m",
-                f"is required: heights are {spec.vertical_datum}, the scene's {r.location.vertical_datum}")  # fmt: skip
-    if g.lidar is None and g.preset != "none":
-        bad("georef.lidar", f"is required by the georef preset {g.preset!r} (or use preset 'none')")
-    if g.gcp is None and g.flightlog is None and g.preset != "none":
-        bad("georef", "needs 'gcp' or 'flightlog' for the initial alignment (or preset 'none')")
-    try:
-        import pyproj
-
-        crs = pyproj.CRS.from_user_input(r.location.crs)
-    except Exception as e:  # pyproj raises CRSError, a plain Exception subclass
-        raise RecipeError(f"{fname}: 'location.crs' is not a CRS pyproj knows: {r.location.crs!r} ({e})") from None
-    if not crs.is_projected:
-        bad("location.crs", f"must be a projected metric CRS (e.g. a UTM zone), got {crs.name}")
-
-
 def parse_recipe(data, *, path: str | Path | None = None, inputs: str | Path | None = None) -> Recipe:
     """Validate a recipe mapping. ``path`` names it in messages and anchors ``inputs:``;
     ``inputs`` (e.g. ``--inputs``) overrides the recipe's own entry."""
     fname = str(path) if path is not None else "<recipe>"
     if data is None:
         raise RecipeError(f"{fname}: empty recipe")
-    r = _section(Recipe, data, "", fname)
-    _check_semantics(r, fname)
+    r = section(Recipe, data, "", fname)
+    check_semantics(r, fname)
     r.path = Path(path) if path is not None else None
     base = Path(path).resolve().parent if path is not None else Path.cwd()
     if inputs is not None:
@@ -499,7 +305,7 @@ def parse_recipes(data, *, path: str | Path | None = None, inputs: str | Path | 
     known = [f.name for f in dataclasses.fields(Recipe) if f.name not in ("path", "inputs_dir")]
     for key in data:
         if key != "scenes" and key not in known:
-            raise RecipeError(f"{fname}: unknown key '{key}'" + _suggest(str(key), known + ["scenes"]))
+            raise RecipeError(f"{fname}: unknown key '{key}'" + suggest(str(key), known + ["scenes"]))
     scenes = data["scenes"]
     if not isinstance(scenes, list) or not scenes:
         raise RecipeError(f"{fname}: 'scenes' must be a non-empty list of scene entries")
@@ -511,7 +317,7 @@ def parse_recipes(data, *, path: str | Path | None = None, inputs: str | Path | 
         for key in entry:
             if key not in known:
                 raise RecipeError(f"{fname}: unknown key 'scenes[{i}].{key}'"
-                                  + _suggest(f"scenes[{i}].{key}", [f"scenes[{i}].{k}" for k in known]))  # fmt: skip
+                                  + suggest(f"scenes[{i}].{key}", [f"scenes[{i}].{k}" for k in known]))  # fmt: skip
         try:
             out.append(parse_recipe(_merge(shared, entry), path=path, inputs=inputs))
         except RecipeError as e:
@@ -539,7 +345,7 @@ def _read_yaml(path: Path):
 
 
 def load_recipes(path: str | Path, *, inputs: str | Path | None = None) -> list[Recipe]:
-    """Read and validate a recipe file: its scenes (structure only; see :func:`check_inputs`)."""
+    """Read and validate a recipe file: its scenes (structure only; see :func:`.inputs.check_inputs`)."""
     path = Path(path)
     return parse_recipes(_read_yaml(path), path=path, inputs=inputs)
 
@@ -575,139 +381,3 @@ def dump_recipe(recipe: Recipe | dict, path: str | Path, *, header: str = "") ->
         text = "".join(f"# {line}\n" if line else "#\n" for line in header.splitlines()) + text
     atomic_write_bytes(path, text.encode())
     return Path(path)
-
-
-# -- inputs ----------------------------------------------------------------------------------
-def list_images(folder: Path) -> list[Path]:
-    """Image files of a folder, sorted by name (hidden files skipped)."""
-    return sorted(
-        p for p in folder.iterdir()
-        if p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".") and p.is_file()
-    )  # fmt: skip
-
-
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the file header, without decoding the pixels."""
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except (UnidentifiedImageError, OSError) as e:
-        raise RecipeError(f"{path}: not a readable image ({e})") from None
-
-
-def _check_sequence(r: Recipe, i: int, s: Sequence, problems: list[str]) -> None:
-    key = f"{r.name}: sequences[{i}] ({s.name})"
-    if s.images is not None:
-        folder = r.resolve(s.images)
-        if not folder.is_dir():
-            problems.append(f"{folder}: sequence folder not found ({key}.images)")
-            return
-        files = list_images(folder)
-        if not files:
-            problems.append(f"{folder}: no images ({', '.join(IMAGE_EXTENSIONS)}) in the sequence folder ({key})")
-            return
-        try:
-            first = image_size(files[0])
-        except RecipeError as e:
-            problems.append(str(e))
-            return
-        for f in files[1:]:
-            try:
-                size = image_size(f)
-            except RecipeError as e:
-                problems.append(str(e))
-                return
-            if size != first:
-                problems.append(
-                    f"{f}: image is {size[0]}x{size[1]}, the first image of sequence {s.name} "
-                    f"({files[0].name}) is {first[0]}x{first[1]}; a sequence needs one image size"
-                )
-                return
-        if r.seq_value(s, "sample_fps") is not None and r.seq_value(s, "source_fps") is None:
-            problems.append(f"{key}: 'sample_fps' needs 'source_fps' for an image folder (or use 'step')")
-    else:
-        path = r.resolve(s.video)
-        if not path.is_file():
-            problems.append(f"{path}: video file not found ({key}.video)")
-            return
-        import cv2
-
-        cap = cv2.VideoCapture(str(path))
-        ok = cap.isOpened() and cap.grab()
-        cap.release()
-        if not ok:
-            problems.append(f"{path}: OpenCV cannot read this video ({key}.video)")
-
-
-def check_inputs(r: Recipe) -> list[str]:
-    """Open every input the recipe names, cheaply (headers only). Returns the problems, each
-    naming the file; empty when the recipe can be built."""
-    problems: list[str] = []
-    if r.inputs_dir is None or not r.inputs_dir.is_dir():
-        return [f"{r.inputs_dir}: inputs folder not found ({r.name}: 'inputs' or --inputs)"]
-    for i, s in enumerate(r.sequences):
-        _check_sequence(r, i, s, problems)
-    g = r.georef
-    if g.lidar is not None:
-        from .georeg import lidar_crs
-
-        for p in r.resolve_glob(g.lidar.files):
-            try:
-                crs = lidar_crs(p)
-            except InputError as e:
-                problems.append(str(e))
-                continue
-            want = g.lidar.crs or r.location.crs
-            if crs is None and g.lidar.crs is None:
-                problems.append(f"{p}: LAS file has no CRS VLR; set 'georef.lidar.crs' in {r.name}")
-            elif crs is not None and not _same_crs(crs, want):
-                problems.append(f"{p}: LAS CRS is {crs.name}, the recipe expects {want}")
-    if g.gcp is not None:
-        from .georeg import read_gcp_file
-
-        try:
-            gcps = read_gcp_file(r.resolve(g.gcp.file))
-            if not _same_crs(gcps.crs, r.location.crs):
-                problems.append(
-                    f"{r.resolve(g.gcp.file)}: line 1: GCP CRS is {gcps.crs.name}, the scene's "
-                    f"CRS is {r.location.crs} (location.crs in {r.name})"
-                )
-        except InputError as e:
-            problems.append(str(e))
-    if g.flightlog is not None:
-        for s in r.sequences:
-            p = r.resolve(g.flightlog.files.format(sequence=s.name))
-            if not p.is_file():
-                problems.append(f"{p}: flight log not found (georef.flightlog.files in {r.name})")
-    if r.gdem is not None:
-        for p in r.resolve_glob(r.gdem.files):
-            if not p.is_file():
-                problems.append(f"{p}: GDEM file not found (gdem.files in {r.name})")
-    if r.masks is not None:
-        for s in r.sequences:
-            p = r.resolve(r.masks.format(sequence=s.name))
-            if not p.is_dir():
-                problems.append(f"{p}: mask folder not found (masks in {r.name})")
-    return problems
-
-
-def _same_crs(a, b) -> bool:
-    import pyproj
-
-    a = a if isinstance(a, pyproj.CRS) else pyproj.CRS.from_user_input(a)
-    b = b if isinstance(b, pyproj.CRS) else pyproj.CRS.from_user_input(b)
-    if a.is_compound:  # a LAS VLR often carries horizontal + vertical; compare the horizontal
-        a = a.sub_crs_list[0]
-    if b.is_compound:
-        b = b.sub_crs_list[0]
-    return a.equals(b, ignore_axis_order=True)
-
-
-def require_inputs(r: Recipe) -> None:
-    """:func:`check_inputs`, raising the first problem (with a count of the others)."""
-    problems = check_inputs(r)
-    if problems:
-        more = f" (and {len(problems) - 1} more problems: uavid3d recipes check {r.name})" if len(problems) > 1 else ""
-        raise RecipeError(problems[0] + more)

@@ -287,6 +287,84 @@ def _undistort_task(model_dir: str, image_dir: str, out_dir: str, out_hw, log: s
 
 
 # -- the stage -------------------------------------------------------------------------------
+def _camera_groups(info: dict, conf: dict) -> tuple[dict[str, list[str]], list[dict], bool]:
+    """(image names by sequence, camera groups, calibrated): one camera per distinct
+    intrinsics (calibrated) or per scene/sequence (self-calibrated)."""
+    names_by_seq: dict[str, list[str]] = {}
+    for f in info["frames"]:
+        names_by_seq.setdefault(f["sequence"], []).append(str(Path(f["image"]).relative_to("images")))
+    seqs = info["sequences"]
+    calibrated = all(s["calibrated"] for s in seqs.values())
+    if any(s["calibrated"] for s in seqs.values()) and not calibrated:
+        raise ValueError("mixing calibrated and self-calibrated sequences in one scene is not supported")
+    groups: list[dict] = []
+    for name, names in names_by_seq.items():
+        s = seqs[name]
+        if calibrated:
+            key = ("PINHOLE", tuple(s["camera"]["params"]))
+        else:
+            key = (conf["camera_model"], name if conf["camera_mode"] == "per_sequence" else None)
+        g = next((g for g in groups if g["key"] == key), None)
+        if g is None:
+            g = {"key": key, "model": key[0], "params": list(key[1]) if calibrated else None, "names": []}
+            groups.append(g)
+        g["names"] += names
+    for g in groups:
+        g.pop("key")
+    return names_by_seq, groups, calibrated
+
+
+class _Steps:
+    """Finished steps are marked by ``out/.done-<step>`` files (hidden: not stage outputs)."""
+
+    def __init__(self, out: Path, tick):
+        self.out, self.tick = out, tick
+
+    def run(self, name: str, fn) -> None:
+        if not (self.out / f".done-{name}").exists():
+            fn()
+            atomic_write_bytes(self.out / f".done-{name}", b"")
+        self.tick()
+
+    def clear(self) -> None:
+        for p in self.out.glob(".done-*"):
+            p.unlink()
+
+
+def _match(executor, out: Path, db: str, names_by_seq: dict, conf: dict, log: str) -> None:
+    pairs = sequential_pairs(names_by_seq, int(conf["overlap"]), bool(conf["quadratic_overlap"]))
+    atomic_write_bytes(out / "pairs.txt", "".join(f"{a} {b}\n" for a, b in pairs).encode())
+    vocab = None
+    if conf["loop_closure"]:
+        vocab = out / "vocab_tree.bin"
+        with native_log(log):
+            build_vocab_tree(Path(db), vocab, words=int(conf["vocab_words"]), seed=int(conf["seed"]),
+                             threads=int(conf["num_threads"]))  # fmt: skip
+        vocab = str(vocab)
+    executor.run(_match_task, db, str(out / "pairs.txt"), vocab, conf, log)
+
+
+def _summary(out: Path, conf: dict, names_by_seq: dict, calibrated: bool, distorted) -> dict:
+    import pycolmap
+
+    report = json.loads((out / "models.json").read_text())
+    rec = pycolmap.Reconstruction(str(out / "model"))
+    registered = {rec.images[i].name for i in rec.reg_image_ids()}
+    all_names = [n for ns in names_by_seq.values() for n in ns]
+    return {
+        "conf": conf,
+        "images": len(all_names),
+        "registered": len(registered),
+        "registered_fraction": len(registered) / max(1, len(all_names)),
+        "unregistered": sorted(set(all_names) - registered),
+        "models": report["models"],
+        "kept": colmap_reconstruction_stats(rec),
+        "image_dir": "sfm" if not calibrated else "frames",
+        "distorted_cameras": distorted,
+        "image_camera": {rec.images[i].name: int(rec.images[i].camera_id) for i in sorted(rec.images)},
+    }
+
+
 def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, executor=None,
          checkpoint=None, log_dir: Path | None = None) -> Path:  # fmt: skip
     """Reconstruct the frames of ``frames_dir`` (a ``frames`` stage output) into ``out``;
@@ -303,86 +381,23 @@ def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, ex
     if (out / "sfm.json").exists():
         return out / "model"
     log = str(Path(log_dir or out) / "colmap.log")
-    step = lambda name: (out / f".done-{name}").exists()  # noqa: E731
-    mark = lambda name: atomic_write_bytes(out / f".done-{name}", b"")  # noqa: E731
-    tick = checkpoint or (lambda: None)
+    steps = _Steps(out, checkpoint or (lambda: None))
     info = read_frames_json(frames_dir)
     image_dir = str(frames_dir / "images")
-    names_by_seq: dict[str, list[str]] = {}
-    for f in info["frames"]:
-        names_by_seq.setdefault(f["sequence"], []).append(str(Path(f["image"]).relative_to("images")))
-    seqs = info["sequences"]
-    calibrated = all(s["calibrated"] for s in seqs.values())
-    if any(s["calibrated"] for s in seqs.values()) and not calibrated:
-        raise ValueError("mixing calibrated and self-calibrated sequences in one scene is not supported")
-    # Camera groups: one camera per distinct intrinsics (calibrated) or per scene/sequence.
-    groups: list[dict] = []
-    for name, names in names_by_seq.items():
-        s = seqs[name]
-        if calibrated:
-            key = ("PINHOLE", tuple(s["camera"]["params"]))
-        else:
-            key = (conf["camera_model"], name if conf["camera_mode"] == "per_sequence" else None)
-        g = next((g for g in groups if g["key"] == key), None)
-        if g is None:
-            g = {"key": key, "model": key[0], "params": list(key[1]) if calibrated else None, "names": []}
-            groups.append(g)
-        g["names"] += names
-    for g in groups:
-        g.pop("key")
+    names_by_seq, groups, calibrated = _camera_groups(info, conf)
     db = str(out / "database.db")
-    if not step("extract"):
-        executor.run(_extract_task, db, image_dir, groups, conf, log)
-        mark("extract")
-    tick()
-    if not step("match"):
-        pairs = sequential_pairs(names_by_seq, int(conf["overlap"]), bool(conf["quadratic_overlap"]))
-        atomic_write_bytes(out / "pairs.txt", "".join(f"{a} {b}\n" for a, b in pairs).encode())
-        vocab = None
-        if conf["loop_closure"]:
-            vocab = out / "vocab_tree.bin"
-            with native_log(log):
-                build_vocab_tree(Path(db), vocab, words=int(conf["vocab_words"]), seed=int(conf["seed"]),
-                                 threads=int(conf["num_threads"]))  # fmt: skip
-            vocab = str(vocab)
-        executor.run(_match_task, db, str(out / "pairs.txt"), vocab, conf, log)
-        mark("match")
-    tick()
-    if not step("map"):
-        # Self-calibrated models are undistorted afterwards: keep the raw one beside.
-        report = executor.run(_map_task, db, image_dir, str(out / "_models"), conf, not calibrated, log,
-                              "model" if calibrated else "model_distorted")  # fmt: skip
-        atomic_write_json(out / "models.json", report)
-        mark("map")
-    tick()
-    report = json.loads((out / "models.json").read_text())
+    steps.run("extract", lambda: executor.run(_extract_task, db, image_dir, groups, conf, log))
+    steps.run("match", lambda: _match(executor, out, db, names_by_seq, conf, log))
+    # Self-calibrated models are undistorted afterwards: keep the raw one beside.
+    steps.run("map", lambda: atomic_write_json(out / "models.json", executor.run(
+        _map_task, db, image_dir, str(out / "_models"), conf, not calibrated, log,
+        "model" if calibrated else "model_distorted")))  # fmt: skip
     distorted = None
     if not calibrated:
-        if not step("undistort"):
-            H, W = info["size"]
-            res = executor.run(_undistort_task, str(out / "model_distorted"), image_dir, str(out), (H, W), log)
-            atomic_write_json(out / "distorted_cameras.json", res)
-            mark("undistort")
+        steps.run("undistort", lambda: atomic_write_json(out / "distorted_cameras.json", executor.run(
+            _undistort_task, str(out / "model_distorted"), image_dir, str(out), tuple(info["size"]), log)))  # fmt: skip
         distorted = json.loads((out / "distorted_cameras.json").read_text())["distorted_cameras"]
-        tick()
-    import pycolmap
-
-    rec = pycolmap.Reconstruction(str(out / "model"))
-    registered = {rec.images[i].name for i in rec.reg_image_ids()}
-    all_names = [n for ns in names_by_seq.values() for n in ns]
-    summary = {
-        "conf": conf,
-        "images": len(all_names),
-        "registered": len(registered),
-        "registered_fraction": len(registered) / max(1, len(all_names)),
-        "unregistered": sorted(set(all_names) - registered),
-        "models": report["models"],
-        "kept": colmap_reconstruction_stats(rec),
-        "image_dir": "sfm" if not calibrated else "frames",
-        "distorted_cameras": distorted,
-        "image_camera": {rec.images[i].name: int(rec.images[i].camera_id) for i in sorted(rec.images)},
-    }
-    for p in out.glob(".done-*"):
-        p.unlink()
+    summary = _summary(out, conf, names_by_seq, calibrated, distorted)
+    steps.clear()
     atomic_write_json(out / "sfm.json", summary)
     return out / "model"

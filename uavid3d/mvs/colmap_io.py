@@ -173,39 +173,68 @@ def write_workspace(
         shift_principal_point: write the cameras through :func:`mvs_camera` (for a workspace
             that only COLMAP's MVS reads).
     """
-    import cv2
-    import pycolmap
-
-    from ..camera import pose_to_pycolmap, to_pycolmap, transform_points
-
     root = Path(root)
     (root / "sparse").mkdir(parents=True, exist_ok=True)
     for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
         (root / "stereo" / sub).mkdir(parents=True, exist_ok=True)
-    img_root = root / "images"
     if images is not None:
-        img_root.mkdir(exist_ok=True)
-        for n in names:
-            ok, buf = cv2.imencode(Path(n).suffix or ".png", cv2.cvtColor(images[n], cv2.COLOR_RGB2BGR))
-            if not ok:
-                raise ValueError(f"cannot encode image {n}")
-            atomic_write_bytes(img_root / n, buf.tobytes())
+        _write_images(root / "images", names, images)
     elif image_dir is not None:
-        src = Path(image_dir).resolve()
-        if src == img_root.resolve() and not img_root.is_symlink():
-            pass  # the images are in place already
-        elif img_root.is_symlink() or img_root.exists():
-            if img_root.is_symlink() and img_root.resolve() == src:
-                pass
-            elif img_root.is_symlink():
-                img_root.unlink()
-                img_root.symlink_to(src, target_is_directory=True)
-            else:
-                raise InputError(f"{img_root}: exists and is not a link to {src}")
-        else:
-            img_root.symlink_to(src, target_is_directory=True)
+        _link_images(root / "images", Path(image_dir).resolve())
     else:
         raise ValueError("give images or image_dir")
+    _sparse_model(names, cameras, poses, points, observations, shift_principal_point).write(str(root / "sparse"))
+    write_configs(root, names, None)
+    return root
+
+
+def _write_images(img_root: Path, names: list[str], images: dict[str, np.ndarray]) -> None:
+    import cv2
+
+    img_root.mkdir(exist_ok=True)
+    for n in names:
+        ok, buf = cv2.imencode(Path(n).suffix or ".png", cv2.cvtColor(images[n], cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise ValueError(f"cannot encode image {n}")
+        atomic_write_bytes(img_root / n, buf.tobytes())
+
+
+def _link_images(img_root: Path, src: Path) -> None:
+    """``images`` as a link to ``src`` (kept when it is one already, or is ``src`` itself)."""
+    if src == img_root.resolve() and not img_root.is_symlink():
+        pass  # the images are in place already
+    elif img_root.is_symlink() or img_root.exists():
+        if img_root.is_symlink() and img_root.resolve() == src:
+            pass
+        elif img_root.is_symlink():
+            img_root.unlink()
+            img_root.symlink_to(src, target_is_directory=True)
+        else:
+            raise InputError(f"{img_root}: exists and is not a link to {src}")
+    else:
+        img_root.symlink_to(src, target_is_directory=True)
+
+
+def _observed_rows(camera: Camera, pose: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Rows of ``pts`` in front of the camera and inside the image."""
+    from ..camera import transform_points
+
+    if not len(pts):
+        return np.zeros(0, np.int64)
+    pc = transform_points(pose, pts)
+    front = pc[:, 2] > 1e-6
+    uv = camera.project(np.where(front[:, None], pc, 1.0))
+    inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < camera.width) & (uv[:, 1] >= 0)
+    inside &= uv[:, 1] < camera.height
+    return np.flatnonzero(inside)
+
+
+def _sparse_model(names, cameras, poses, points, observations, shift_principal_point: bool):
+    """The pycolmap Reconstruction of the workspace: one camera per distinct intrinsics, the
+    posed images with the points they observe as keypoints, the points with their tracks."""
+    import pycolmap
+
+    from ..camera import pose_to_pycolmap, to_pycolmap, transform_points
 
     rec = pycolmap.Reconstruction()
     cam_ids: dict[tuple, int] = {}
@@ -217,32 +246,20 @@ def write_workspace(
         if key not in cam_ids:
             cam_ids[key] = len(cam_ids) + 1
             rec.add_camera_with_trivial_rig(to_pycolmap(cam, camera_id=cam_ids[key]))
-        cid = cam_ids[key]
         if observations is not None:
             rows = np.asarray(observations.get(n, []), dtype=np.int64)
-        elif len(pts):
-            pc = transform_points(poses[n], pts)
-            front = pc[:, 2] > 1e-6
-            uv = cameras[n].project(np.where(front[:, None], pc, 1.0))
-            inside = front & (uv[:, 0] >= 0) & (uv[:, 0] < cam.width) & (uv[:, 1] >= 0)
-            inside &= uv[:, 1] < cam.height
-            rows = np.flatnonzero(inside)
         else:
-            rows = np.zeros(0, np.int64)
-        if len(rows):
-            uv = cam.project(transform_points(poses[n], pts[rows]))
-        else:
-            uv = np.zeros((0, 2))
-        img = pycolmap.Image(name=n, keypoints=uv.astype(np.float64), camera_id=cid, image_id=i)
+            # the unshifted camera (its width and height are the shifted one's)
+            rows = _observed_rows(cameras[n], poses[n], pts)
+        uv = cam.project(transform_points(poses[n], pts[rows])) if len(rows) else np.zeros((0, 2))
+        img = pycolmap.Image(name=n, keypoints=uv.astype(np.float64), camera_id=cam_ids[key], image_id=i)
         rec.add_image_with_trivial_frame(img, pose_to_pycolmap(poses[n]))
         for k, r in enumerate(rows):
             tracks[r].add_element(i, k)
     for p, tr in zip(pts, tracks, strict=True):
         if tr.length() >= 1:
             rec.add_point3D(p, tr, np.array([128, 128, 128], np.uint8))
-    rec.write(str(root / "sparse"))
-    write_configs(root, names, None)
-    return root
+    return rec
 
 
 def write_configs(root, names: list[str], sources: dict[str, list[str]] | None) -> None:

@@ -35,18 +35,16 @@ def run_cpu(model, mvs_root: Path, frames: list[str], sources: dict[str, list[st
             conf: dict, masks: dict[str, np.ndarray] | None = None, *,
             checkpoint=None) -> dict:  # fmt: skip
     """Depth and normal maps for ``frames`` into ``mvs_root/stereo``. Returns per-frame stats
-    (times, valid fractions) for the QA report. ``conf`` keys: ``sweep`` (fields of
+    (times, valid fractions) for the QA report. ``conf`` (a resolved one of
+    :data:`.stage.CONFS`) keys: ``sweep`` (fields of
     :class:`SweepParams`), ``consistency`` (``max_reproj_px``, ``max_rel_depth``,
     ``min_consistent``, ``average``), ``normals`` (``step``, ``smooth``).
 
     Resumable: a frame whose raw sweep (``<name>.photometric.bin``, written atomically) exists
     is read back instead of swept again; the caller removes maps of other inputs first.
     ``checkpoint()`` is called after each swept frame."""
-    params = SweepParams(**conf.get("sweep", {}))
-    cc = {"max_reproj_px": 1.0, "max_rel_depth": 0.01, "min_consistent": 1, "average": True}
-    cc.update(conf.get("consistency", {}))
-    nc = {"step": 2, "smooth": 5}
-    nc.update(conf.get("normals", {}))
+    params = SweepParams(**conf["sweep"])
+    cc, nc = conf["consistency"], conf["normals"]
     grays: dict[str, np.ndarray] = {}
 
     def gray(n):

@@ -29,7 +29,7 @@ def run_cuda(mvs_root: Path, frames: list[str], options: dict, *, num_threads: i
     t0 = time.perf_counter()
     pycolmap.patch_match_stereo(str(mvs_root), workspace_format="COLMAP", options=opts)
     dt = time.perf_counter() - t0
-    itype = "geometric" if options.get("geom_consistency", True) else "photometric"
+    itype = "geometric" if options["geom_consistency"] else "photometric"
     stats = {}
     for n in frames:
         p = mvs_root / "stereo/depth_maps" / f"{n}.{itype}.bin"

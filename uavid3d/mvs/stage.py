@@ -39,16 +39,16 @@ Outputs (under ``out``):
     ``depth/<name without extension>.npy``  float32 z-depth (H, W) per frame, 0 = no label.
     ``qa.json``         back-end, timings, per-frame valid fractions and label coverage, LiDAR
                         roof distances (mean, median, 80th percentile).
-    ``dense.json``      the stage record, written last: conf, back-end, frames, checksums of
-                        the outputs, versions. ``main`` returns its path.
+    ``dense.json``      the stage record (:mod:`uavid3d.records`), written last: its key,
+                        conf, back-end, frames, checksums of the outputs, versions. ``main``
+                        returns its path.
 """
 
 from __future__ import annotations
 
 import copy
-import hashlib
+import dataclasses
 import io
-import json
 import logging
 import os
 import shutil
@@ -58,10 +58,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import records
 from ..errors import InputError
-from ..store import atomic_write_bytes, atomic_write_json, sha256_file
+from ..store import atomic_write_bytes, atomic_write_json
+from ..versions import versions
 from . import colmap_io, views
 from .dense import FUSION_PRESETS, clean_cloud, fuse, prepare_fusion_maps, render_labels
+from .planesweep import SweepParams
 
 __all__ = ["CONFS", "main", "resolve_conf", "cuda_available", "depth_relpath"]
 
@@ -87,10 +90,7 @@ CONFS: dict[str, dict] = {
     "cpu-planesweep": {
         **copy.deepcopy(_COMMON),
         "backend": "cpu-planesweep",
-        "sweep": {"sweep_scale": 0.5, "window_coarse": 5, "window_fine": 7, "max_step_px": 1.0,
-                  "min_planes": 24, "max_planes": 160, "best_k": 2, "refine": True,
-                  "refine_steps": 3, "refine_step": 0.5, "min_zncc": 0.5, "min_std": 0.002,
-                  "max_rel_err_px": 0.2},
+        "sweep": dataclasses.asdict(SweepParams()),
         "consistency": {"max_reproj_px": 1.0, "max_rel_depth": 0.01, "min_consistent": 1,
                         "average": True},
         "normals": {"step": 2, "smooth": 5},
@@ -170,6 +170,10 @@ def depth_relpath(name: str) -> str:
     return (Path("depth") / p.with_suffix(".npy")).as_posix()
 
 
+# Libraries whose output lands in the stage's files (their versions are in its key).
+DISTS = ("pycolmap", "pycolmap-cuda12", "open3d-cpu", "open3d", "opencv-python-headless", "opencv-python", "numpy")
+
+
 def _load_masks(mask_dir: Path | None, names, cameras) -> dict[str, np.ndarray] | None:
     if mask_dir is None:
         return None
@@ -192,90 +196,52 @@ def _load_masks(mask_dir: Path | None, names, cameras) -> dict[str, np.ndarray] 
     return out
 
 
-def _fingerprint(workspace: Path, model, frames, conf, extra, masks) -> str:
-    """Inputs of the stage: the sparse model (content), the images (name, size, mtime: hashing
-    thousands of frames would cost more than it saves), masks (content), frames, conf."""
-    h = hashlib.sha256()
-    for f in sorted((workspace / "sparse").glob("*")):
-        if f.is_file():
-            h.update(f.name.encode() + sha256_file(f).encode())
-    for n in model.names:
-        st = model.image_path(n).stat()
-        h.update(f"{n}:{st.st_size}:{st.st_mtime_ns}".encode())
-    if masks is not None:
-        for f in sorted(Path(masks).rglob("*.png")):
-            h.update(f.name.encode() + sha256_file(f).encode())
-    h.update(json.dumps({"frames": frames, "conf": conf, "extra": extra, "code": _code_hash()},
-                        sort_keys=True, default=str).encode())  # fmt: skip
-    return h.hexdigest()
-
-
-def _code_hash() -> str:
-    """sha256 of this package's sources: a code change invalidates the stage record."""
-    h = hashlib.sha256()
-    for f in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(f.name.encode() + f.read_bytes())
-    return h.hexdigest()
-
-
 def _versions() -> dict:
-    import open3d
-    import pycolmap
-
-    from .. import __version__ as uv
-
-    return {"uavid3d": uv, "pycolmap": pycolmap.__version__, "pycolmap_cuda": cuda_available(),
-            "open3d": open3d.__version__, "opencv": cv2.__version__, "numpy": np.__version__,
-            "uavid3d.mvs code sha256": _code_hash()}  # fmt: skip
+    return {**versions(DISTS, runtime=False), "pycolmap_cuda": cuda_available()}
 
 
-def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | None = None,
-         overwrite: bool = False, lidar: list[Path] | None = None,
-         lidar_shift=(0.0, 0.0, 0.0), masks: Path | None = None, checkpoint=None) -> Path:  # fmt: skip
-    """Run the dense stage; see the module docstring for inputs and outputs. Returns the path
-    of the stage record ``out/dense.json``.
+def _key(workspace: Path, model, frames, conf, extra, masks) -> str:
+    """The stage's key (see :mod:`uavid3d.records`): the sparse model and the masks (content),
+    the images (name, size, mtime), frames, conf, code and library versions."""
+    return records.digest({
+        "sparse": records.output_files(workspace / "sparse"),
+        "images": records.fingerprint([model.image_path(n) for n in model.names], workspace),
+        "masks": records.output_files(Path(masks)) if masks is not None else None,
+        "frames": frames, "conf": conf, "extra": extra,
+        "code": records.code_hash(records.imported_modules(__name__)), "versions": _versions(),
+    })  # fmt: skip
 
-    An interrupted run resumes: depth maps already in ``out/mvs/stereo`` for the same inputs
-    (tagged there with the inputs' fingerprint) are reused; maps of other inputs are removed.
-    ``checkpoint()`` is called after each frame's depth map (the builder's kill hook)."""
-    workspace, out = Path(workspace), Path(out)
-    conf = resolve_conf(conf)
-    model = colmap_io.read_workspace(workspace)
+
+def _valid_record(rec_path: Path, key: str) -> dict | None:
+    """The record at ``rec_path`` when it holds ``key`` and every output has its checksum."""
+    _, rec = records.read_record(rec_path, key)
+    if rec is None or records.changed_outputs(rec["outputs"], records.file_digests(rec_path.parent, rec["outputs"])):
+        return None
+    return rec
+
+
+def _posed_frames(model, frames, workspace: Path) -> list[str]:
     if frames is None:
-        frames = list(model.names)
+        return list(model.names)
     missing = [f for f in frames if f not in model.cameras]
     if missing:
         raise InputError(f"{workspace / 'sparse'}: frames not posed in the model: {missing[:5]}"
                          + (" ..." if len(missing) > 5 else ""))  # fmt: skip
-    lidar = [Path(p) for p in (lidar or [])]
-    extra = {"lidar": [str(p) for p in lidar], "lidar_shift": [float(v) for v in lidar_shift],
-             "masks": str(masks) if masks else None}  # fmt: skip
-    fp = _fingerprint(workspace, model, frames, conf, extra, masks)
-    rec_path = out / "dense.json"
-    if rec_path.exists() and not overwrite:
-        try:
-            rec = json.loads(rec_path.read_text())
-            if rec.get("fingerprint") == fp and all(
-                (out / rel).is_file() and sha256_file(out / rel) == dig
-                for rel, dig in rec.get("outputs", {}).items()
-            ):
-                log.info("dense stage: %s is up to date (back-end %s)", rec_path, rec["backend"])
-                return rec_path
-        except (json.JSONDecodeError, KeyError, OSError):
-            pass
-    with_unlink = rec_path.exists()
-    if with_unlink:
-        rec_path.unlink()  # outputs are being rewritten: never leave a stale record beside them
-    out.mkdir(parents=True, exist_ok=True)
-    t_start = time.perf_counter()
-    c_start = time.process_time()  # CPU seconds of all threads: comparable on a shared machine
-    backend = conf["backend"]
-    log.info("dense stage: back-end %s on %d frames of %s", backend, len(frames), workspace)
-    cv2.setNumThreads(int(conf["num_threads"]) if conf["num_threads"] > 0 else -1)
+    return frames
 
-    # -- views and depth ranges -------------------------------------------------------------
+
+@dataclasses.dataclass
+class _Plan:
+    """Per frame: source views of the sweep, neighbours of the consistency check, depth range."""
+
+    sources: dict
+    neighbours: dict
+    ranges: dict
+
+
+def _plan_views(model, frames, conf) -> _Plan:
     vc = conf["views"]
-    pool = list(model.names) if backend == "cpu-planesweep" else list(frames)
+    pool = list(model.names) if conf["backend"] == "cpu-planesweep" else list(frames)
     sel = dict(min_angle_deg=vc["min_angle_deg"], opt_angle_deg=vc["opt_angle_deg"],
                max_angle_deg=vc["max_angle_deg"])  # fmt: skip
     sources = {f: views.select_sources(model, f, pool, vc["num_sources"], **sel) for f in frames}
@@ -284,11 +250,15 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
     dr = conf["depth_range"]
     ranges = {f: views.depth_range(model, f, lo_pct=dr["lo_pct"], hi_pct=dr["hi_pct"],
                                    margin=tuple(dr["margin"]), clip=dr["clip"]) for f in frames}  # fmt: skip
+    return _Plan(sources, neighbours, ranges)
 
-    # -- the MVS workspace -------------------------------------------------------------------
+
+def _mvs_workspace(out: Path, workspace: Path, model, frames, sources, key: str, overwrite: bool) -> Path:
+    """``out/mvs``: the model, the configs; depth maps of other inputs removed, those of the
+    same inputs (tagged with the key) kept for the sweep to resume from."""
     mvs = out / "mvs"
     tag = mvs / "stereo" / ".inputs"
-    if (mvs / "stereo").exists() and not (tag.is_file() and tag.read_text() == fp and not overwrite):
+    if (mvs / "stereo").exists() and not (tag.is_file() and tag.read_text() == key and not overwrite):
         for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
             shutil.rmtree(mvs / "stereo" / sub, ignore_errors=True)
     colmap_io.write_workspace(mvs, model.names, model.cameras, model.poses,
@@ -296,36 +266,38 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
                               observations=model.observations if model.observations else None,
                               shift_principal_point=True)  # fmt: skip
     colmap_io.write_configs(mvs, frames, sources)
-    tag.write_text(fp)
-    mask_arrays = _load_masks(masks, frames, model.cameras)
-    mask_dir = None
-    if mask_arrays:
-        mask_dir = mvs / "masks"
-        for n, m in mask_arrays.items():
-            ok, buf = cv2.imencode(".png", m.astype(np.uint8) * 255)
-            atomic_write_bytes(mask_dir / f"{n}.png", buf.tobytes())
+    tag.write_text(key)
+    return mvs
 
-    # -- depth maps --------------------------------------------------------------------------
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    if backend == "cpu-planesweep":
+
+def _write_masks(mvs: Path, mask_arrays) -> Path | None:
+    """The masks as fusion reads them (``mvs/masks/<name>.png``); None without masks."""
+    if not mask_arrays:
+        return None
+    mask_dir = mvs / "masks"
+    for n, m in mask_arrays.items():
+        ok, buf = cv2.imencode(".png", m.astype(np.uint8) * 255)
+        atomic_write_bytes(mask_dir / f"{n}.png", buf.tobytes())
+    return mask_dir
+
+
+def _depth_maps(model, mvs: Path, frames, plan: _Plan, conf, mask_arrays, checkpoint) -> dict:
+    if conf["backend"] == "cpu-planesweep":
         from .cpu import run_cpu
 
-        per_frame = run_cpu(model, mvs, frames, sources, neighbours, ranges, conf, mask_arrays,
-                            checkpoint=checkpoint)  # fmt: skip
-    else:
-        from .cuda import run_cuda
+        return run_cpu(model, mvs, frames, plan.sources, plan.neighbours, plan.ranges, conf, mask_arrays,
+                       checkpoint=checkpoint)  # fmt: skip
+    from .cuda import run_cuda
 
-        per_frame = run_cuda(mvs, frames, conf["patch_match"], num_threads=conf["num_threads"])
-    t_mvs = time.perf_counter() - t0
-    c_mvs = time.process_time() - c0
+    return run_cuda(mvs, frames, conf["patch_match"], num_threads=conf["num_threads"])
 
-    # -- fusion, cleaning --------------------------------------------------------------------
-    t0 = time.perf_counter()
+
+def _fuse(out: Path, mvs: Path, frames, conf, mask_dir) -> tuple[np.ndarray, np.ndarray]:
+    """Fused points and normals, sorted (see below)."""
     fws = prepare_fusion_maps(mvs, out / "fusion", frames, int(conf["fusion_upsample"]))
-    pts, nrm = fuse(fws, out / "fused.ply", options=conf["fusion"],
-                    mask_dir=mask_dir, num_threads=conf.get("fusion_threads", conf["num_threads"]))  # fmt: skip
-    if not conf.get("keep_intermediate", False):
+    pts, nrm = fuse(fws, out / "fused.ply", options=conf["fusion"], mask_dir=mask_dir,
+                    num_threads=conf["fusion_threads"])  # fmt: skip
+    if not conf["keep_intermediate"]:
         # The upsampled maps (~35 MB a frame) and the raw cloud are derived data.
         (out / "fused.ply").unlink(missing_ok=True)
         if fws != mvs:
@@ -337,80 +309,141 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
     pts = pts[order]
     if len(nrm) == len(order):
         nrm = nrm[order]
-    t_fuse = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    keep = clean_cloud(pts, **conf["clean"])
-    cloud = pts[keep]
-    _write_ply(out / "dense_cloud.ply", cloud, nrm[keep] if len(nrm) == len(pts) else None)
-    t_clean = time.perf_counter() - t0
+    return pts, nrm
 
-    # -- labels ------------------------------------------------------------------------------
-    t0 = time.perf_counter()
+
+def _label_stats(d: np.ndarray) -> dict:
+    v = d[d > 0]
+    return {"labelled": float((d > 0).mean()),
+            "depth_min": float(v.min()) if len(v) else None,
+            "depth_median": float(np.median(v)) if len(v) else None,
+            "depth_max": float(v.max()) if len(v) else None}  # fmt: skip
+
+
+def _write_labels(out: Path, cloud: np.ndarray, model, frames, conf, mask_arrays) -> tuple[dict, list]:
+    """``depth/<name>.npy`` per frame; returns the per-frame label figures and the labelled
+    views (camera at the label size, pose, depth) for the roof check."""
     lc = conf["labels"]
-    outputs = {}
-    label_stats = {}
-    views_for_qa = []
+    stats, views_for_qa = {}, []
     # float32 is exact enough near the origin of the shifted world frame and halves the
     # projector's memory traffic.
     for n, d in render_labels(cloud.astype(np.float32), model.cameras, model.poses, frames,
                               label_size=lc["size"], masks=mask_arrays,
                               window=tuple(lc["window"]) if lc["window"] else None,
                               rel_threshold=lc["rel_threshold"], max_depth=lc["max_depth"]):  # fmt: skip
-        rel = depth_relpath(n)
         buf = io.BytesIO()
         np.save(buf, d.astype(np.float32))
-        atomic_write_bytes(out / rel, buf.getvalue())
-        outputs[rel] = None
+        atomic_write_bytes(out / depth_relpath(n), buf.getvalue())
         cam = model.cameras[n]
         if d.shape != cam.shape:
             cam = cam.resize(d.shape[1], d.shape[0])
         views_for_qa.append((cam, model.poses[n], d))
-        v = d[d > 0]
-        label_stats[n] = {"labelled": float((d > 0).mean()),
-                          "depth_min": float(v.min()) if len(v) else None,
-                          "depth_median": float(np.median(v)) if len(v) else None,
-                          "depth_max": float(v.max()) if len(v) else None}  # fmt: skip
-    t_labels = time.perf_counter() - t0
+        stats[n] = _label_stats(d)
+    return stats, views_for_qa
 
-    # -- LiDAR roof check --------------------------------------------------------------------
-    roof = None
-    if lidar:
-        from .qa import lidar_check, read_lidar_points
 
-        lo, hi = cloud.min(axis=0) - 5.0, cloud.max(axis=0) + 5.0
-        L = read_lidar_points(lidar, classes=tuple(conf["lidar"]["classes"]), shift=lidar_shift,
-                              bbox=(lo, hi))  # fmt: skip
-        roof = lidar_check(cloud, L, views=views_for_qa, k=conf["lidar"]["k"])
-        roof["classes"] = list(conf["lidar"]["classes"])
-        log.info("LiDAR roof check: %s", roof["point_to_surface"])
+def _roof_check(cloud: np.ndarray, lidar: list[Path], lidar_shift, views_for_qa, conf) -> dict | None:
+    """Distances of the cleaned cloud to the LiDAR's roof points (None without LiDAR)."""
+    if not lidar:
+        return None
+    from .qa import lidar_check, read_lidar_points
 
-    frames_qa = {n: {**per_frame.get(n, {}), **label_stats.get(n, {})} for n in frames}
-    t_total = time.perf_counter() - t_start
-    qa = {
+    lo, hi = cloud.min(axis=0) - 5.0, cloud.max(axis=0) + 5.0
+    L = read_lidar_points(lidar, classes=tuple(conf["lidar"]["classes"]), shift=lidar_shift,
+                          bbox=(lo, hi))  # fmt: skip
+    roof = lidar_check(cloud, L, views=views_for_qa, k=conf["lidar"]["k"])
+    roof["classes"] = list(conf["lidar"]["classes"])
+    log.info("LiDAR roof check: %s", roof["point_to_surface"])
+    return roof
+
+
+class _Timer:
+    """Wall and CPU seconds (all threads: comparable on a shared machine) of the steps."""
+
+    def __init__(self):
+        self.t0, self.c0 = time.perf_counter(), time.process_time()
+        self.times: dict[str, float] = {}
+        self._t, self._c = self.t0, self.c0
+
+    def lap(self, name: str) -> None:
+        t, c = time.perf_counter(), time.process_time()
+        self.times[name], self.times[f"{name}_cpu"] = t - self._t, c - self._c
+        self._t, self._c = t, c
+
+    def total(self) -> tuple[float, float]:
+        return time.perf_counter() - self.t0, time.process_time() - self.c0
+
+
+def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | None = None,
+         overwrite: bool = False, lidar: list[Path] | None = None,
+         lidar_shift=(0.0, 0.0, 0.0), masks: Path | None = None, checkpoint=None) -> Path:  # fmt: skip
+    """Run the dense stage; see the module docstring for inputs and outputs. Returns the path
+    of the stage record ``out/dense.json``.
+
+    An interrupted run resumes: depth maps already in ``out/mvs/stereo`` for the same inputs
+    (tagged there with the stage's key) are reused; maps of other inputs are removed.
+    ``checkpoint()`` is called after each frame's depth map (the builder's kill hook)."""
+    workspace, out = Path(workspace), Path(out)
+    conf = resolve_conf(conf)
+    model = colmap_io.read_workspace(workspace)
+    frames = _posed_frames(model, frames, workspace)
+    lidar = [Path(p) for p in (lidar or [])]
+    extra = {"lidar": [str(p) for p in lidar], "lidar_shift": [float(v) for v in lidar_shift],
+             "masks": str(masks) if masks else None}  # fmt: skip
+    key = _key(workspace, model, frames, conf, extra, masks)
+    rec_path = out / "dense.json"
+    if not overwrite and (rec := _valid_record(rec_path, key)) is not None:
+        log.info("dense stage: %s is up to date (back-end %s)", rec_path, rec["backend"])
+        return rec_path
+    rec_path.unlink(missing_ok=True)  # outputs are being rewritten: never leave a stale record beside them
+    out.mkdir(parents=True, exist_ok=True)
+    timer = _Timer()
+    log.info("dense stage: back-end %s on %d frames of %s", conf["backend"], len(frames), workspace)
+    cv2.setNumThreads(int(conf["num_threads"]) if conf["num_threads"] > 0 else -1)
+    plan = _plan_views(model, frames, conf)
+    mvs = _mvs_workspace(out, workspace, model, frames, plan.sources, key, overwrite)
+    mask_arrays = _load_masks(masks, frames, model.cameras)
+    mask_dir = _write_masks(mvs, mask_arrays)
+    timer.lap("setup")
+    per_frame = _depth_maps(model, mvs, frames, plan, conf, mask_arrays, checkpoint)
+    timer.lap("mvs")
+    pts, nrm = _fuse(out, mvs, frames, conf, mask_dir)
+    timer.lap("fusion")
+    keep = clean_cloud(pts, **conf["clean"])
+    cloud = pts[keep]
+    _write_ply(out / "dense_cloud.ply", cloud, nrm[keep] if len(nrm) == len(pts) else None)
+    timer.lap("clean")
+    label_stats, views_for_qa = _write_labels(out, cloud, model, frames, conf, mask_arrays)
+    timer.lap("labels")
+    roof = _roof_check(cloud, lidar, lidar_shift, views_for_qa, conf)
+    qa = _qa(conf["backend"], frames, pts, cloud, timer, label_stats, per_frame, roof)
+    atomic_write_json(out / "qa.json", qa)
+    names = [*(depth_relpath(n) for n in label_stats), "qa.json", "dense_cloud.ply"]
+    names += ["fused.ply"] if (out / "fused.ply").exists() else []
+    records.write_record(rec_path, key, records.file_digests(out, names), stage="dense", backend=conf["backend"],
+                         conf=conf, workspace=str(workspace), frames=frames, inputs=extra,
+                         versions=_versions(), times_s=qa["times_s"])  # fmt: skip
+    log.info("dense stage done with back-end %s in %.1fs: %s", conf["backend"], qa["times_s"]["total"], rec_path)
+    return rec_path
+
+
+def _qa(backend: str, frames, pts, cloud, timer: _Timer, label_stats, per_frame, roof) -> dict:
+    """``qa.json``: back-end, sizes, timings, per-frame figures, the roof check."""
+    t = timer.times
+    total, total_cpu = timer.total()
+    return {
         "backend": backend,
         "cuda_available": cuda_available(),
         "n_frames": len(frames),
         "n_fused_points": int(len(pts)),
         "n_cloud_points": int(len(cloud)),
-        "times_s": {"mvs": t_mvs, "mvs_per_frame": t_mvs / max(len(frames), 1), "fusion": t_fuse,
-                    "clean": t_clean, "labels": t_labels, "total": t_total,
-                    "mvs_cpu": c_mvs, "total_cpu": time.process_time() - c_start},  # fmt: skip
+        "times_s": {"mvs": t["mvs"], "mvs_per_frame": t["mvs"] / max(len(frames), 1), "fusion": t["fusion"],
+                    "clean": t["clean"], "labels": t["labels"], "total": total,
+                    "mvs_cpu": t["mvs_cpu"], "total_cpu": total_cpu},  # fmt: skip
         "mean_labelled": float(np.mean([s["labelled"] for s in label_stats.values()])),
         "lidar_roof_check": roof,
-        "frames": frames_qa,
+        "frames": {n: {**per_frame.get(n, {}), **label_stats.get(n, {})} for n in frames},
     }
-    atomic_write_json(out / "qa.json", qa)
-    outputs["qa.json"] = None
-    outputs["dense_cloud.ply"] = None
-    if (out / "fused.ply").exists():
-        outputs["fused.ply"] = None
-    outputs = {rel: sha256_file(out / rel) for rel in outputs}
-    record = {"stage": "dense", "backend": backend, "fingerprint": fp, "conf": conf,
-              "workspace": str(workspace), "frames": frames, "inputs": extra,
-              "outputs": outputs, "versions": _versions(), "times_s": qa["times_s"]}  # fmt: skip
-    atomic_write_json(rec_path, record)
-    log.info("dense stage done with back-end %s in %.1fs: %s", backend, t_total, rec_path)
-    return rec_path
 
 
 def _write_ply(path: Path, points: np.ndarray, normals: np.ndarray | None) -> None:
