@@ -15,9 +15,10 @@ import rasterio
 from pyproj import Transformer
 from rasterio.transform import from_origin
 
-from uavid3d import calibrate as calmod
-from uavid3d import evaluate as ev
+from uavid3d.bench import calibrate as calmod
+from uavid3d.bench import evaluate as ev
 from uavid3d.camera import Camera, look_at
+from uavid3d.cli import evaluate as ev_cli
 from uavid3d.errors import InputError
 from uavid3d.metrics import METRIC_KEYS
 from uavid3d.scaling.analytic import city, render, ssi_prediction
@@ -96,7 +97,7 @@ def test_evaluate_end_to_end(dataset, tmp_path):
     calmod.calibrate(root, pred, cal, scenes=["flat"])
     out = tmp_path / "res"
     parser = argparse.ArgumentParser()
-    ev.register(parser.add_subparsers())
+    ev_cli.register(parser.add_subparsers())
     a = parser.parse_args(["evaluate", "--data", str(root), "--pred", str(pred), "--methods",
                            "reference-lsq", "fixed", "camera-height", "tandepth",
                            "tandepth-robust", "--out", str(out), "--calibration", str(cal),
@@ -200,8 +201,10 @@ def test_synthetic_world_end_to_end(tmp_path):
     datum converted with the scene's stated geoid offset and checked against the LiDAR, the
     flight log's altitude sync gives the AGL, and TanDepth scales every frame."""
     synth = pytest.importorskip("uavid3d.synth")
-    from uavid3d import gdem
     from uavid3d.camera import camera_center
+    from uavid3d.geo.altitude import flight_log_heights
+    from uavid3d.geo.flightlog import read_flight_log
+    from uavid3d.geo.prepare import prepare_scene
     from uavid3d.store import read_dataset
 
     out = synth.generate("tiny", tmp_path / "w", seed=3, progress=False)
@@ -220,7 +223,7 @@ def test_synthetic_world_end_to_end(tmp_path):
         assert e["tandepth"]["abs_rel"] < 2.5 * e["reference-lsq"]["abs_rel"] + 0.01
     _, scenes = read_dataset(gt)
     sc = scenes[0]
-    st = gdem.prepare_scene(sc, cache_dir=tmp_path / "c")
+    st = prepare_scene(sc, cache_dir=tmp_path / "c")
     chk = st.index["datum_checks"][0]
     assert chk["source"] == "lidar" and chk["ok"] and abs(chk["median_m"]) < 2.0
     assert (
@@ -229,7 +232,7 @@ def test_synthetic_world_end_to_end(tmp_path):
     )
     # Altitude sync from the take-off record, then AGL of every frame of the sequence.
     seq = sc.frames[0].sequence
-    h = gdem.flight_log_heights(gdem.read_flight_log(out / "flightlog" / f"{seq}.csv"), st.surface)
+    h = flight_log_heights(read_flight_log(out / "flightlog" / f"{seq}.csv"), st.surface)
     frames = [f for f in sc.frames if f.sequence == seq]
     z_true = np.array([camera_center(f.cam_from_world)[2] for f in frames])
     assert np.all(np.abs(h["z"][1:] - z_true) < 6.0)  # GDEM noise, DSM and GPS: metres

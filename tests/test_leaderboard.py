@@ -21,11 +21,10 @@ from uavid3d.bench.leaderboard import (
     check_entry,
     entry_from_results,
     load_entries,
-    register,
     render,
-    render_html,
-    render_markdown,
 )
+from uavid3d.bench.leaderboard_render import render_html, render_markdown
+from uavid3d.cli.leaderboard import register
 from uavid3d.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -152,8 +151,8 @@ def test_entry_checks_and_html_escaping(entries):
 
 def _fake_eval(tmp_path):
     """A real `uavid3d evaluate` run on a tiny fake dataset."""
+    from uavid3d.bench.evaluate import evaluate
     from uavid3d.data.fake import make_fake_dataset
-    from uavid3d.evaluate import evaluate
     from uavid3d.store import read_dataset
 
     gt = make_fake_dataset(tmp_path / "gt", scenes=("alpha", "beta"), frames_per_sequence=2,
@@ -171,7 +170,7 @@ def _fake_eval(tmp_path):
 
 
 def test_add_evaluate_output_then_render(tmp_path):
-    pytest.importorskip("uavid3d.evaluate", reason="uavid3d.evaluate (issue 4) not in this tree")
+    pytest.importorskip("uavid3d.bench.evaluate", reason="uavid3d.bench.evaluate (issue 4) not in this tree")
     out = _fake_eval(tmp_path)
     lb = tmp_path / "lb"
     with pytest.raises(InputError, match="--model"):
@@ -194,7 +193,7 @@ def test_add_evaluate_output_then_render(tmp_path):
 
 
 def test_cli_add_and_render(tmp_path, capsys):
-    pytest.importorskip("uavid3d.evaluate", reason="uavid3d.evaluate (issue 4) not in this tree")
+    pytest.importorskip("uavid3d.bench.evaluate", reason="uavid3d.bench.evaluate (issue 4) not in this tree")
     out = _fake_eval(tmp_path)
     p = argparse.ArgumentParser()
     register(p.add_subparsers())

@@ -8,7 +8,7 @@ import pytest
 
 from uavid3d.camera import Camera, look_at
 from uavid3d.errors import InputError
-from uavid3d.gdem import TileStore, WorldFrame
+from uavid3d.geo.tiles import TileStore, WorldFrame
 from uavid3d.scaling import Frame, get_method, list_methods, parse_method_spec
 from uavid3d.scaling.analytic import AnalyticScene, city, pixel_points, render, ssi_prediction
 

@@ -25,14 +25,12 @@ from uavid3d import PROTOCOL_VERSION
 from uavid3d.bench.submission import (
     Limits,
     SubmissionError,
-    _Capped,
-    _png_check,
-    _read_npy,
     evaluate_submission,
-    register,
     validate,
-    write_submission,
 )
+from uavid3d.bench.submission_format import write_submission
+from uavid3d.bench.submission_io import _Capped, _png_check, _read_npy
+from uavid3d.cli.submit import register
 from uavid3d.data.fake import make_fake_dataset
 from uavid3d.errors import InputError
 from uavid3d.store import read_scene
@@ -442,11 +440,11 @@ def _untimed(summary) -> str:
                        for s, by in summary.items()}, sort_keys=True)  # fmt: skip
 
 
-@pytest.mark.skipif(importlib.util.find_spec("uavid3d.evaluate") is None,
-                    reason="uavid3d.evaluate (issue 4) is not in this tree; `submit evaluate` "
+@pytest.mark.skipif(importlib.util.find_spec("uavid3d.bench.evaluate") is None,
+                    reason="uavid3d.bench.evaluate (issue 4) is not in this tree; `submit evaluate` "
                     "scores through it")  # fmt: skip
 def test_valid_submission_scores_exactly_like_evaluate(gt, preds, tmp_path):
-    from uavid3d.evaluate import evaluate
+    from uavid3d.bench.evaluate import evaluate
 
     methods = ["reference-lsq", "reference-median"]  # need no calibration nor GDEM tiles
     for container, fmt in (("s.zip", "npy"), ("s.h5", "npy")):

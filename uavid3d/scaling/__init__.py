@@ -7,6 +7,9 @@
 
 Methods: ``reference-median``, ``reference-lsq`` (offline, need GT), ``fixed``,
 ``camera-height``, ``tandepth``, ``tandepth-robust``, ``temporal`` / ``tandepth-temporal``.
+What the benchmark needs to know about each (offline or online, needs GDEM tiles, needs a
+calibration, its fallback) lives on the method class: ``method_info(name)``,
+``list_methods(offline=...)``, ``is_offline(spec)``.
 """
 
 from .base import (
@@ -15,13 +18,16 @@ from .base import (
     Calibration,
     Frame,
     Method,
+    MethodInfo,
     ScaleResult,
     aligned_to_depth,
     frame_agl,
     frame_disparity,
     get_method,
+    is_offline,
     list_methods,
     load_calibration,
+    method_info,
     parse_method_spec,
     register_method,
     to_disparity,
@@ -35,6 +41,9 @@ __all__ = [
     "load_calibration",
     "get_method",
     "list_methods",
+    "method_info",
+    "is_offline",
+    "MethodInfo",
     "parse_method_spec",
     "register_method",
     "aligned_to_depth",

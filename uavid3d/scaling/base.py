@@ -36,6 +36,9 @@ __all__ = [
     "register_method",
     "get_method",
     "list_methods",
+    "method_info",
+    "is_offline",
+    "MethodInfo",
     "parse_method_spec",
 ]
 
@@ -53,7 +56,7 @@ class Frame:
         agl: height above ground (metres); NaN = unknown (then taken from ``tiles`` if any).
         depth_range: (min, max) evaluation range in metres (range mask, disparity policy).
         gt_depth: (H, W) reference depth, only for the offline ``reference-*`` methods.
-        tiles: the scene's GDEM :class:`~uavid3d.gdem.TileStore` (TanDepth).
+        tiles: the scene's GDEM :class:`~uavid3d.geo.tiles.TileStore` (TanDepth).
         frame_id, sequence, index: identity and order (temporal smoothing).
         kind: what ``rel`` is (``PRED_KINDS``).
         cache: per-frame memo shared by methods (the CSF mask is computed once per frame).
@@ -185,9 +188,20 @@ def load_calibration(cal) -> Calibration:
 # -- methods and their registry ----------------------------------------------------------------
 class Method:
     """Base class. Subclasses are dataclasses (their fields are the parameters) with a
-    ``name`` class attribute and ``recover(rel, frame) -> ScaleResult``."""
+    ``name`` class attribute and ``recover(rel, frame) -> ScaleResult``, and declare their
+    facts as class attributes (read through :func:`method_info`):
+
+    * ``offline``: uses the frame's reference depth (an upper bound, never ranked);
+    * ``needs_tiles``: uses the scene's GDEM tiles;
+    * ``needs_calibration``: takes and needs a calibration (``uavid3d calibrate``);
+    * ``fallback``: the method it uses when it cannot scale a frame, or None (a method with a
+      ``fallback`` parameter declares its default there)."""
 
     name = "?"
+    offline = False
+    needs_tiles = False
+    needs_calibration = False
+    fallback = None
 
     def recover(self, rel, frame: Frame) -> ScaleResult:  # pragma: no cover - interface
         raise NotImplementedError
@@ -224,18 +238,51 @@ def _load_all():
     from . import camera_height, fixed, reference, tandepth, temporal  # noqa: F401
 
 
-def list_methods() -> list[str]:
+@dataclass(frozen=True)
+class MethodInfo:
+    """What the benchmark needs to know about a registered method (its class attributes)."""
+
+    name: str
+    offline: bool
+    needs_tiles: bool
+    needs_calibration: bool
+    fallback: str | None
+
+
+def list_methods(offline: bool | None = None) -> list[str]:
+    """Registered method names, sorted; only the offline (True) or online (False) ones when
+    ``offline`` is given."""
     _load_all()
-    return sorted(_REGISTRY)
+    return sorted(n for n, c in _REGISTRY.items() if offline is None or c.offline == offline)
+
+
+def method_info(name: str) -> MethodInfo:
+    """The facts of method ``name`` (:class:`MethodInfo`); unknown names raise
+    :class:`InputError` naming the known ones."""
+    cls = _method_class(name)
+    return MethodInfo(name, bool(cls.offline), bool(cls.needs_tiles),
+                      bool(cls.needs_calibration), cls.fallback)  # fmt: skip
+
+
+def is_offline(spec: str) -> bool:
+    """Whether the method of ``spec`` (a name or ``name:key=value,...``) is a registered
+    offline method; False for names the registry does not know."""
+    _load_all()
+    cls = _REGISTRY.get(spec.split(":", 1)[0].strip())
+    return bool(cls is not None and cls.offline)
+
+
+def _method_class(name: str) -> type:
+    _load_all()
+    if name not in _REGISTRY:
+        raise InputError(f"unknown scaling method {name!r}; known: {', '.join(sorted(_REGISTRY))}")
+    return _REGISTRY[name]
 
 
 def get_method(name: str, **params) -> Method:
     """A method instance by registry name, e.g. ``get_method("tandepth", calibration=path)``.
     Unknown names or parameters raise :class:`InputError` naming the known ones."""
-    _load_all()
-    if name not in _REGISTRY:
-        raise InputError(f"unknown scaling method {name!r}; known: {', '.join(sorted(_REGISTRY))}")
-    cls = _REGISTRY[name]
+    cls = _method_class(name)
     known = {f.name for f in dataclasses.fields(cls)}
     bad = set(params) - known
     if bad:

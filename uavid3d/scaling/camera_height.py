@@ -61,6 +61,7 @@ class CameraHeight(_Fallback, Method):
     ``use_csf``/``use_normals``, ``max_normal_angle`` (deg), ``min_pixels``, ``fallback``."""
 
     name = "camera-height"
+    needs_calibration = True
     calibration: object = None
     csf: object = None
     use_csf: bool = True

@@ -23,6 +23,7 @@ class Fixed(Method):
     """``depth = 1 / (s_fixed * rel + t_fixed)``; ``calibration``: calib.json path or dict."""
 
     name = "fixed"
+    needs_calibration = True
     calibration: object = None
 
     def __post_init__(self):

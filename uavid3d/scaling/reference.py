@@ -31,6 +31,7 @@ class ReferenceLSQ(Method):
     """``argmin_{s,t} sum (s * d_hat + t - 1/D*)^2`` over valid GT pixels in the depth range."""
 
     name = "reference-lsq"
+    offline = True
 
     def recover(self, rel, frame: Frame) -> ScaleResult:
         x = frame_disparity(rel, frame)
@@ -51,6 +52,7 @@ class ReferenceMedian(Method):
     """``s = median(D*) / median(D)`` in depth space (D = 1/rel for disparity predictions)."""
 
     name = "reference-median"
+    offline = True
 
     def recover(self, rel, frame: Frame) -> ScaleResult:
         x = frame_disparity(rel, frame)

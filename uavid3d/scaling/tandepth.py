@@ -66,6 +66,8 @@ class TanDepth(_Fallback, Method):
     (5, 7) and 0.04), ``fallback`` (a method name or None)."""
 
     name = "tandepth"
+    needs_tiles = True
+    needs_calibration = True
     calibration: object = None
     csf: object = None
     use_csf: bool = True

@@ -24,15 +24,20 @@ from .base import (
     get_method,
     register_method,
 )
+from .tandepth import TanDepth
 
 
 @register_method
 @dataclass
 class Temporal(Method):
     """``base``: method name; ``base_params``: its parameters (plus ``calibration`` and
-    ``csf``, passed through when given here)."""
+    ``csf``, passed through when given here). Its facts are those of its base: the class
+    declares the default base's (tandepth), an instance takes its own base's."""
 
     name = "temporal"
+    needs_tiles = TanDepth.needs_tiles
+    needs_calibration = TanDepth.needs_calibration
+    fallback = TanDepth.fallback
     base: str = "tandepth"
     base_params: dict = field(default_factory=dict)
     calibration: object = None
@@ -48,6 +53,9 @@ class Temporal(Method):
                 bp.setdefault(k, getattr(self, k))
         self._base = get_method(self.base, **bp)
         self._state = None
+        b = self._base
+        self.needs_tiles, self.needs_calibration, self.fallback = (
+            b.needs_tiles, b.needs_calibration, b.fallback)  # fmt: skip
 
     def params(self) -> dict:
         return {"base": self.base, "base_params": self._base.params(), "alpha": self.alpha,

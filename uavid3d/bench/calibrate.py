@@ -15,21 +15,21 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import InputError
+from ..errors import InputError
 
-__all__ = ["calibrate", "register"]
+__all__ = ["calibrate"]
 
 
 def calibrate(data, pred, out, *, scenes=None, max_frames=None, pred_kind=None,
               command=None) -> dict:  # fmt: skip
     """Write ``out`` (calib.json) and return its contents."""
-    from . import PROTOCOL_VERSION
-    from .align import DegenerateFitError, lsq_scale_shift
+    from .. import PROTOCOL_VERSION
+    from ..align import DegenerateFitError, lsq_scale_shift
+    from ..metrics import valid_mask
+    from ..scaling import to_disparity
+    from ..scaling.base import CALIBRATION_FORMAT
+    from ..store import atomic_write_json
     from .evaluate import Predictions, iter_frames
-    from .metrics import valid_mask
-    from .scaling import to_disparity
-    from .scaling.base import CALIBRATION_FORMAT
-    from .store import atomic_write_json
 
     preds = Predictions(pred, kind=pred_kind)
     per = []
@@ -74,30 +74,3 @@ def calibrate(data, pred, out, *, scenes=None, max_frames=None, pred_kind=None,
     }
     atomic_write_json(out, rec)
     return rec
-
-
-def register(sub) -> None:
-    p = sub.add_parser("calibrate", help="fixed (s, t) from validation data (median of per-frame "
-                       "least squares)",
-                       description="Calibrate the fixed disparity-space scaling used by the "
-                       "'fixed' method and the adapted CSF: median of per-frame least-squares "
-                       "(s, t) against GT.")  # fmt: skip
-    p.add_argument(
-        "--data", required=True, help="GT dataset root (dataset.json) or one scene folder"
-    )
-    p.add_argument("--pred", required=True, help="prediction folder (<frame_id>.npy)")
-    p.add_argument("--out", required=True, help="calib.json to write")
-    p.add_argument("--scenes", nargs="+", help="only these scene ids")
-    p.add_argument("--max-frames", type=int, help="at most this many frames per scene")
-    p.add_argument("--pred-kind", choices=("relative-disparity", "relative-depth", "metric-depth"))
-    p.set_defaults(func=_main)
-
-
-def _main(a) -> int:
-    from .evaluate import command_line
-
-    rec = calibrate(a.data, a.pred, a.out, scenes=a.scenes, max_frames=a.max_frames,
-                    pred_kind=a.pred_kind, command=command_line(a, "calibrate"))  # fmt: skip
-    print(f"calibration s={rec['scale']:.6g} t={rec['shift']:.6g} from {rec['n_frames']} frames "
-          f"-> {a.out}")  # fmt: skip
-    return 0
