@@ -21,6 +21,6 @@ if not pycolmap.has_cuda:
 PY
 command -v nvidia-smi >/dev/null && nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 # 30 frames per sequence at 512x1024; seq1 is the forward flight over area a.
-python3 -m uavid3d.mvs.check --preset flat-urban --sequence seq1 --frames-per-sequence 30 \
+python3 -m uavid3d check mvs --preset flat-urban --sequence seq1 --frames-per-sequence 30 \
     --out "$OUT" --backends cuda-patchmatch cpu-planesweep
 echo "figures: $OUT/figures.json"

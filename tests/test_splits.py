@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from uavid3d.cli.data import register
 from uavid3d.data.fake import make_fake_dataset
 from uavid3d.data.splits import (
     SYNTHETIC_SCENE_SPLITS,
@@ -15,7 +16,6 @@ from uavid3d.data.splits import (
     make_scene_splits,
     make_uavid_splits,
     read_split,
-    register,
     scan_uavid,
 )
 from uavid3d.errors import InputError

@@ -20,17 +20,15 @@ differs from the scene's is refused as stale. Handles open lazily, once per proc
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import csv
-import hashlib
 import io
 import json
 import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["FORMAT", "shard_path", "pack_scene", "pack_dataset", "PackedScene", "register"]
+__all__ = ["FORMAT", "COMPRESSIONS", "shard_path", "pack_scene", "pack_dataset", "PackedScene"]
 
 FORMAT = "uavid3d-packed/1"
 COMPRESSIONS = ("none", "lzf", "gzip")
@@ -38,10 +36,6 @@ COMPRESSIONS = ("none", "lzf", "gzip")
 
 def shard_path(packed_dir, scene_id: str) -> Path:
     return Path(packed_dir) / f"{scene_id}.h5"
-
-
-def _sha256(path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def pack_scene(scene_dir, out_path, *, compression: str = "none", check: bool = True) -> Path:
@@ -54,7 +48,7 @@ def pack_scene(scene_dir, out_path, *, compression: str = "none", check: bool = 
     import numpy as np
 
     from .. import __version__
-    from ..store import StoreError, read_scene, verify
+    from ..store import StoreError, read_scene, sha256_file, verify
 
     if compression not in COMPRESSIONS:
         raise ValueError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
@@ -78,7 +72,7 @@ def pack_scene(scene_dir, out_path, *, compression: str = "none", check: bool = 
             f.attrs["scene_id"] = meta.scene_id
             f.attrs["scene_json"] = (scene_dir / "scene.json").read_text()
             f.attrs["frames_csv"] = (scene_dir / "frames.csv").read_text()
-            f.attrs["manifest_sha256"] = _sha256(scene_dir / "MANIFEST.json")
+            f.attrs["manifest_sha256"] = sha256_file(scene_dir / "MANIFEST.json")
             f.attrs["uavid3d_version"] = __version__
             f.create_dataset("frame_id", data=[r.frame_id for r in scene.frames],
                              dtype=h5py.string_dtype())  # fmt: skip
@@ -149,9 +143,11 @@ def pack_dataset(root, out_dir=None, *, scenes=None, compression: str = "none",
 def _shard_is_current(shard, scene_dir) -> bool:
     import h5py
 
+    from ..store import sha256_file
+
     try:
         with h5py.File(shard, "r") as f:
-            return f.attrs.get("manifest_sha256") == _sha256(Path(scene_dir) / "MANIFEST.json")
+            return f.attrs.get("manifest_sha256") == sha256_file(Path(scene_dir) / "MANIFEST.json")
     except (OSError, FileNotFoundError):
         return False
 
@@ -165,7 +161,7 @@ class PackedScene:
     def __init__(self, path, *, scene_dir=None):
         import h5py
 
-        from ..store import FrameRecord, SceneMeta, StoreError
+        from ..store import FrameRecord, SceneMeta, StoreError, sha256_file
 
         self.path = Path(path)
         try:
@@ -190,7 +186,7 @@ class PackedScene:
         if ids != [r.frame_id for r in self.frames] or shapes != ((len(ids), H, W, 3), (len(ids), H, W)):
             raise StoreError(f"{self.path}: frame ids or array shapes disagree with its frames_csv")
         if scene_dir is not None and (Path(scene_dir) / "MANIFEST.json").exists():
-            if _sha256(Path(scene_dir) / "MANIFEST.json") != digest:
+            if sha256_file(Path(scene_dir) / "MANIFEST.json") != digest:
                 raise StoreError(
                     f"{self.path}: stale shard, the scene {scene_dir} changed since packing; "
                     f"run `uavid3d pack {Path(scene_dir).parent} --overwrite`"
@@ -230,28 +226,3 @@ class PackedScene:
         d = dict(self.__dict__)
         d["_f"], d["_pid"] = None, None
         return d
-
-
-# -- CLI ---------------------------------------------------------------------------------------
-def register(sub) -> None:
-    p = sub.add_parser(
-        "pack",
-        help="pack each scene into one HDF5 shard for fast loading",
-        description="Pack each scene of a dataset into ROOT/packed/<scene>.h5 (one chunk per "
-        "frame). The loader reads shards and files alike; up-to-date shards are kept.",
-    )
-    p.add_argument("root", help="dataset root (holds dataset.json)")
-    p.add_argument("--out", help="shard folder (default ROOT/packed)")
-    p.add_argument("--scene", action="append", help="pack only this scene (repeatable)")
-    p.add_argument("--compression", choices=COMPRESSIONS, default="none",
-                   help="chunk compression (default none: fastest to read)")  # fmt: skip
-    p.add_argument("--overwrite", action="store_true", help="repack up-to-date shards too")
-    p.set_defaults(func=_main)
-
-
-def _main(args: argparse.Namespace) -> int:
-    paths = pack_dataset(args.root, args.out, scenes=args.scene, compression=args.compression,
-                         overwrite=args.overwrite, progress=True)  # fmt: skip
-    for p in paths:
-        print(p)
-    return 0

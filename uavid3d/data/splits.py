@@ -35,7 +35,7 @@ __all__ = [
     "make_uavid_splits",
     "make_scene_splits",
     "check_splits",
-    "register",
+    "find_split_dirs",
 ]
 
 SPLITS = ("train", "val", "test")
@@ -249,6 +249,14 @@ Check with `uavid3d splits check {out} --data {data_root}`.
 
 
 # -- checking ------------------------------------------------------------------------------------
+def find_split_dirs(base="splits") -> list[Path]:
+    """The folders of ``base`` that hold frame lists (what ``splits check`` checks by default)."""
+    base = Path(base)
+    if not base.is_dir():
+        return []
+    return sorted(p for p in base.iterdir() if p.is_dir() and any(p.glob("*_files.txt")))
+
+
 def check_splits(splits_dir, data_root=None) -> tuple[list[str], list[str]]:
     """``(problems, notes)`` of the frame lists in ``splits_dir``: malformed lines, a frame in
     two splits, a scene in both train and test; with ``data_root`` also every listed frame must
@@ -321,67 +329,3 @@ def _check_exist(d, lists, root) -> list[str]:
             head = "; ".join(missing[:10]) + (f"; ... {len(missing) - 10} more" if len(missing) > 10 else "")
             problems.append(f"{split_file(d, split)}: {len(missing)} listed frame(s) missing: {head}")
     return problems
-
-
-# -- CLI -----------------------------------------------------------------------------------------
-def register(sub) -> None:
-    p = sub.add_parser("splits", help="make or check the train/val/test frame lists",
-                       description="Split frame lists (<split>_files.txt, '<scene> <frame_id>' "
-                       "per line), by scene, never by frame.")  # fmt: skip
-    ss = p.add_subparsers(dest="splits_command", metavar="ACTION")
-    m = ss.add_parser("make", help="derive the split from your UAVid copy's train/valid/test folders")
-    m.add_argument("uavid_root", metavar="UAVID_ROOT", help="UAVid copy (train/, valid/, test/ inside)")
-    m.add_argument("--data", required=True, help="the built dataset root (its scenes group the sequences)")
-    m.add_argument("--out", default="splits/uavid", help="output folder (default splits/uavid)")
-    m.set_defaults(func=_main_make)
-    s = ss.add_parser("synthetic", help="frame lists for a dataset of the synthetic presets")
-    s.add_argument("data", metavar="DATASET", help="synthetic dataset root")
-    s.add_argument("--out", help="output folder (default DATASET/splits, where the loader looks first)")
-    s.set_defaults(func=_main_synthetic)
-    c = ss.add_parser("check", help="every listed frame exists; no scene spans train and test")
-    c.add_argument("dirs", nargs="*", metavar="SPLITS_DIR",
-                   help="folders of frame lists (default: each folder of ./splits that has some)")
-    c.add_argument("--data", help="dataset root to check the frames against")
-    c.set_defaults(func=_main_check)
-    p.set_defaults(func=lambda _args: _usage(p))
-
-
-def _usage(parser) -> int:
-    parser.print_help()
-    return 2
-
-
-def _main_make(args) -> int:
-    counts = make_uavid_splits(args.uavid_root, args.data, args.out)
-    print(f"{args.out}: " + ", ".join(f"{k} {v} frames" for k, v in counts.items()))
-    return 0
-
-
-def _main_synthetic(args) -> int:
-    args.out = args.out or str(Path(args.data) / "splits")
-    counts = make_scene_splits(
-        args.data, SYNTHETIC_SCENE_SPLITS, args.out, title="Splits of the synthetic presets",
-        command=f"uavid3d splits synthetic {args.data} --out {args.out}",
-    )
-    print(f"{args.out}: " + ", ".join(f"{k} {v} frames" for k, v in counts.items()))
-    return 0
-
-
-def _main_check(args) -> int:
-    dirs = [Path(d) for d in args.dirs]
-    if not dirs:
-        base = Path("splits")
-        dirs = sorted(p for p in base.iterdir() if p.is_dir() and any(p.glob("*_files.txt"))) if base.is_dir() else []
-        if not dirs:
-            raise InputError("no frame lists under ./splits; name the folders to check")
-    failed = False
-    for d in dirs:
-        problems, notes = check_splits(d, args.data)
-        for n in notes:
-            print(f"  {n}")
-        for pr in problems:
-            print(f"FAIL {pr}")
-        print(f"{'FAIL' if problems else 'ok'} {d}")
-        failed |= bool(problems)
-    return 1 if failed else 0
-

@@ -9,15 +9,15 @@ import time
 
 import numpy as np
 
-from ..perf import benchmark
+from .core import benchmark
 
 __all__ = ["bench_loader"]
 
 
 def bench_loader(repeat: int = 10, *, frames: int = 8, size=(512, 1024)) -> dict:
-    from .dataset import UAVid3D
-    from .fake import make_fake_dataset
-    from .packed import pack_dataset
+    from ..data.dataset import UAVid3D
+    from ..data.fake import make_fake_dataset
+    from ..data.packed import pack_dataset
 
     with tempfile.TemporaryDirectory(prefix="uavid3d-perf-loader-") as tmp:
         make_fake_dataset(tmp, scenes=("perf",), frames_per_sequence=frames, size=size,
