@@ -369,7 +369,11 @@ def test_same_seed_same_bytes(tmp_path):
     assert da == db
     c = generate("tiny", tmp_path / "c", seed=8, frames=2, size=(48, 96), progress=False)
     dc = _digest(c)
-    assert dc.keys() == da.keys() or dc.keys() != da.keys()  # tile names may differ
+    # the same layout; only the LiDAR tile names may differ, and each world lists its own tiles
+    assert {k for k in dc if not k.startswith("lidar/")} == {k for k in da if not k.startswith("lidar/")}
+    for root, d in ((a, da), (c, dc)):
+        tiles = json.loads((root / "world.json").read_text())["lidar"]["files"]
+        assert sorted(f for fs in tiles.values() for f in fs) == sorted(k for k in d if k.startswith("lidar/"))
     assert dc.get("sequences/seq1/Images/000000.png") != da["sequences/seq1/Images/000000.png"]
 
 
@@ -433,7 +437,7 @@ def test_presets_and_overrides():
 
 
 def test_cli(tmp_path):
-    from uavid3d.synth.cli import register
+    from uavid3d.cli.synth import register
 
     parser = argparse.ArgumentParser()
     sub = parser.add_subparsers(dest="command")

@@ -58,9 +58,14 @@ Frame ids are ``<sequence>_<index:06d>``; image ``<index:06d>.png`` of a sequenc
 ``index``, taken at ``index / fps`` seconds. Same preset, seed, frames and size give the same
 bytes.
 
-Modules: :mod:`.presets`, :mod:`.world` (terrain, layout, meshes, ground truth access),
-:mod:`.textures`, :mod:`.render`, :mod:`.flight`, :mod:`.sensors`, :mod:`.predictions`,
-:mod:`.generate`, :mod:`.preview`, :mod:`.cli`.
+Modules, in the order of the data flow: :mod:`.presets` (the parameters), :mod:`.world` (the
+:class:`World` and its ground truth accessors; :func:`build_world` composes :mod:`.terrain`
+(height field, DTM grid, lakes), :mod:`.roads`, :mod:`.areas` (occupancy and cover rasters),
+:mod:`.populate` with :mod:`.buildings`, :mod:`.vegetation` and :mod:`.vehicles`, which add to
+an :mod:`.assembly` of :mod:`.meshes`), :mod:`.flight` (plans and camera poses),
+:mod:`.textures` + :mod:`.render` (frames, depth, labels), :mod:`.sensors` (LiDAR, GDEM, GCPs,
+flight logs), :mod:`.predictions`, :mod:`.generate` (the output folder) and :mod:`.preview`.
+The command is ``uavid3d.cli.synth``.
 """
 
 from .generate import generate, scene_id_of

@@ -6,12 +6,13 @@ from __future__ import annotations
 import io
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
 from .. import PROTOCOL_VERSION, __version__
+from ..camera import Camera
 from ..store import (
     FrameRecord,
     SceneMeta,
@@ -24,9 +25,9 @@ from ..store import (
 from . import sensors
 from .flight import camera_poses, make_camera
 from .predictions import MODELS, SequencePredictor, model_card
-from .presets import get_preset, preset_to_dict
+from .presets import Preset, get_preset, preset_to_dict
 from .render import Renderer
-from .world import build_world
+from .world import World, build_world
 
 __all__ = ["generate", "scene_id_of"]
 
@@ -74,20 +75,69 @@ def generate(
     """
     t_start = time.perf_counter()
     tm = timings if timings is not None else {}
-    p = get_preset(preset).with_overrides(frames=frames, size=size)
-    if distortion is not None and distortion is not False:
-        from dataclasses import replace
-
-        dist = (
-            DEFAULT_LENS_DISTORTION if distortion is True else tuple(float(v) for v in distortion)
-        )
-        if len(dist) != 4:
-            raise ValueError(f"distortion must be (k1, k2, p1, p2), got {distortion!r}")
-        p = replace(p, camera=replace(p.camera, distortion=dist))
+    p = _with_distortion(get_preset(preset).with_overrides(frames=frames, size=size), distortion)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.perf_counter()
+    run = _world_and_flights(p, seed, out)
+    tm["world_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    scans, lidar_files = _write_lidar(run)
+    tm["lidar_s"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    gd, gdem_rel = _write_gdem(run)
+    tm["gdem_s"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    areas_used = [a.spec.name for a in run.world.areas
+                  if any(f["area"] == a.spec.name for f in run.frames)]  # fmt: skip
+    writers = {a: SceneWriter(out / "gt", _scene_meta(run, a, lidar_files, gdem_rel))
+               for a in areas_used}  # fmt: skip
+    renderer = Renderer(run.world)
+    preview_frame = _render_frames(run, renderer, writers, video, preview, progress)
+    tm["frames_s"] = time.perf_counter() - t0
+
+    _write_records(run, writers, areas_used)
+    info = _world_info(run, gd, gdem_rel, lidar_files, scans)
+    atomic_write_json(out / "world.json", _jsonable(info))
+    if preview and preview_frame is not None:
+        from .preview import write_preview
+
+        t0 = time.perf_counter()
+        write_preview(out / "preview.png", run.world, run.cam, *preview_frame, scans, gd,
+                      renderer=renderer)  # fmt: skip
+        tm["preview_s"] = time.perf_counter() - t0
+    tm["total_s"] = time.perf_counter() - t_start
+    return out
+
+
+@dataclass
+class _Run:
+    """What every step of one :func:`generate` call shares."""
+
+    p: Preset  # with the call's overrides
+    seed: int
+    out: Path
+    world: World
+    cam: Camera
+    trajs: dict  # sequence -> camera_poses(...)
+    frames: list[dict]  # seq, index, area, pose, image, id
+
+
+def _with_distortion(p: Preset, distortion) -> Preset:
+    if distortion is None or distortion is False:
+        return p
+    from dataclasses import replace
+
+    dist = DEFAULT_LENS_DISTORTION if distortion is True else tuple(float(v) for v in distortion)
+    if len(dist) != 4:
+        raise ValueError(f"distortion must be (k1, k2, p1, p2), got {distortion!r}")
+    return replace(p, camera=replace(p.camera, distortion=dist))
+
+
+def _world_and_flights(p: Preset, seed: int, out: Path) -> _Run:
+    """The world, the camera, every sequence's poses and the GCP targets (which need them)."""
     world = build_world(p, seed)
     cam = make_camera(p.camera)
     trajs = {s.name: camera_poses(world, s) for s in p.sequences}
@@ -99,91 +149,103 @@ def generate(
                                "id": FrameRecord.make_id(s.name, i)})  # fmt: skip
     world.scene("video")
     sensors.place_gcps(world, frame_list, cam)
-    tm["world_s"] = time.perf_counter() - t0
+    return _Run(p, seed, out, world, cam, trajs, frame_list)
 
-    # -- references: LiDAR tiles, GDEM --------------------------------------------------------
-    t0 = time.perf_counter()
+
+def _write_lidar(run: _Run) -> tuple[dict, dict[str, list[str]]]:
+    """One ALS scan per area, written as tiles; returns the scans and each area's files."""
     lidar_files: dict[str, list[str]] = {}
-    scans = {ar.spec.name: sensors.scan_lidar(world, ar) for ar in world.areas}
+    scans = {ar.spec.name: sensors.scan_lidar(run.world, ar) for ar in run.world.areas}
     for name, scan in scans.items():
-        lidar_files[name] = sensors.write_lidar_tiles(world, [scan], out / "lidar")
-    tm["lidar_s"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    gd = sensors.make_gdem(world)
+        lidar_files[name] = sensors.write_lidar_tiles(run.world, [scan], run.out / "lidar")
+    return scans, lidar_files
+
+
+def _write_gdem(run: _Run) -> tuple[dict, str]:
+    gd = sensors.make_gdem(run.world)
     gdem_rel = "gdem/" + sensors.gdem_name(gd["lat_c"], gd["lon_c"])
-    sensors.write_gdem(gd, out / gdem_rel, world)
-    tm["gdem_s"] = time.perf_counter() - t0
+    sensors.write_gdem(gd, run.out / gdem_rel, run.world)
+    return gd, gdem_rel
 
-    # -- frames, GT and predictions -----------------------------------------------------------
-    t0 = time.perf_counter()
-    geo = p.geo
-    areas_used = [
-        a.spec.name for a in world.areas if any(f["area"] == a.spec.name for f in frame_list)
-    ]
-    writers = {}
-    for a in areas_used:
-        sid = scene_id_of(p.name, a)
-        seqs = [s.name for s in p.sequences if s.area == a]
-        rel = "../../"
-        meta = SceneMeta(
-            scene_id=sid, crs=geo.crs, global_shift=world.global_shift,
-            vertical_datum=geo.vertical_datum, depth_range=tuple(p.depth_range),
-            image_size=tuple(p.camera.size), depth_format="png16",
-            sources={
-                "paths_relative_to": "scene folder",
-                "sequences": {s: f"{rel}sequences/{s}" for s in seqs},
-                "lidar": {"files": [rel + f for f in lidar_files.get(a, [])],
-                          "crs": f"{geo.crs}+{geo.vertical_crs.split(':')[1]}",
-                          "vertical_datum": geo.vertical_datum, "epoch": "older than the video",
-                          "years_before_video": p.lidar.years_before_video},
-                "gdem": {"files": [rel + gdem_rel], "crs": "EPSG:4326",
-                         "vertical_datum": "WGS84 ellipsoidal", "product": "TanDEM-X 30 m EDEM-like",
-                         "stated_noise_m": p.gdem.noise_m},
-                "geoid": {"offset_m": geo.geoid_offset_m,
-                          "definition": f"h_ellipsoidal = H_{geo.vertical_datum} + offset_m"},
-                "gcp": {"file": rel + "gcp_list.txt", "format": "opendronemap",
-                        "image_names": "relative to sequences/", "vertical_datum": geo.vertical_datum},
-                "flightlog": {"files": {s: f"{rel}flightlog/{s}.csv" for s in seqs},
-                              "abs_alt": "GPS, WGS84 ellipsoidal", "rel_alt": "barometric, above take-off",
-                              "altitude_sync": "first record: take-off point on the ground below frame 0"},
-                "predictions": {m: f"{rel}predictions/{m}" for m in p.predictions},
-                "world": rel + "world.json",
-            },
-            extra={"generator": "uavid3d.synth", "preset": p.name, "seed": int(seed), "area": a,
-                   "sequences": seqs, "uavid3d_version": __version__},
-        )  # fmt: skip
-        writers[a] = SceneWriter(out / "gt", meta)
-    renderer = Renderer(world)
-    dist = p.camera.distortion
-    predictors = {(m, s.name): SequencePredictor(MODELS[m], seed, s.name, p.camera.size, s.frames)
-                  for m in p.predictions for s in p.sequences}  # fmt: skip
 
-    videos: dict = {}
+def _scene_meta(run: _Run, a: str, lidar_files: dict, gdem_rel: str) -> SceneMeta:
+    """The GT scene of area ``a``: its metadata and ``sources`` (paths from the scene folder)."""
+    p, geo, seed = run.p, run.p.geo, run.seed
+    sid = scene_id_of(p.name, a)
+    seqs = [s.name for s in p.sequences if s.area == a]
+    rel = "../../"
+    return SceneMeta(
+        scene_id=sid, crs=geo.crs, global_shift=run.world.global_shift,
+        vertical_datum=geo.vertical_datum, depth_range=tuple(p.depth_range),
+        image_size=tuple(p.camera.size), depth_format="png16",
+        sources={
+            "paths_relative_to": "scene folder",
+            "sequences": {s: f"{rel}sequences/{s}" for s in seqs},
+            "lidar": {"files": [rel + f for f in lidar_files.get(a, [])],
+                      "crs": f"{geo.crs}+{geo.vertical_crs.split(':')[1]}",
+                      "vertical_datum": geo.vertical_datum, "epoch": "older than the video",
+                      "years_before_video": p.lidar.years_before_video},
+            "gdem": {"files": [rel + gdem_rel], "crs": "EPSG:4326",
+                     "vertical_datum": "WGS84 ellipsoidal", "product": "TanDEM-X 30 m EDEM-like",
+                     "stated_noise_m": p.gdem.noise_m},
+            "geoid": {"offset_m": geo.geoid_offset_m,
+                      "definition": f"h_ellipsoidal = H_{geo.vertical_datum} + offset_m"},
+            "gcp": {"file": rel + "gcp_list.txt", "format": "opendronemap",
+                    "image_names": "relative to sequences/", "vertical_datum": geo.vertical_datum},
+            "flightlog": {"files": {s: f"{rel}flightlog/{s}.csv" for s in seqs},
+                          "abs_alt": "GPS, WGS84 ellipsoidal", "rel_alt": "barometric, above take-off",
+                          "altitude_sync": "first record: take-off point on the ground below frame 0"},
+            "predictions": {m: f"{rel}predictions/{m}" for m in p.predictions},
+            "world": rel + "world.json",
+        },
+        extra={"generator": "uavid3d.synth", "preset": p.name, "seed": int(seed), "area": a,
+               "sequences": seqs, "uavid3d_version": __version__},
+    )  # fmt: skip
 
-    def write_frame(f, fr, raw):
-        if video:
-            _video_frame(videos, out, f, p, (fr if raw is None else raw).rgb)
+
+class _FrameWriter:
+    """Writes one rendered frame: raw image and labels, GT (rgb, depth, pose) into its scene,
+    the simulated predictions and, with ``video``, the sequence's MP4."""
+
+    def __init__(self, run: _Run, writers: dict, video: bool):
+        p = run.p
+        self.run, self.writers, self.video, self.videos = run, writers, video, {}
+        self.predictors = {
+            (m, s.name): SequencePredictor(MODELS[m], run.seed, s.name, p.camera.size, s.frames)
+            for m in p.predictions for s in p.sequences}  # fmt: skip
+
+    def __call__(self, f: dict, fr, raw) -> None:
+        run, out = self.run, self.run.out
+        if self.video:
+            _video_frame(self.videos, out, f, run.p, (fr if raw is None else raw).rgb)
         rgb_png = encode_rgb_png(fr.rgb)
         raw_png = rgb_png if raw is None else encode_rgb_png(raw.rgb)
         labels = fr.labels if raw is None else raw.labels
         atomic_write_bytes(out / "sequences" / f["image"], raw_png)
         atomic_write_bytes(out / "sequences" / f["seq"] / "Labels" / f"{f['index']:06d}.png",
                            encode_rgb_png(labels))  # fmt: skip
-        tr = trajs[f["seq"]]
-        rec = FrameRecord(f["id"], f["seq"], f["index"], "dense", cam, f["pose"],
+        tr = run.trajs[f["seq"]]
+        rec = FrameRecord(f["id"], f["seq"], f["index"], "dense", run.cam, f["pose"],
                           float(tr["agl"][f["index"]]))  # fmt: skip
-        w = writers[f["area"]]
+        w = self.writers[f["area"]]
         w.add_file(f"rgb/{f['id']}.png", rgb_png)
         w.add_frame(rec, None, fr.depth)
-        for m in p.predictions:
-            pred = predictors[(m, f["seq"])].predict(f["index"], fr.depth, fr.material)
+        for m in run.p.predictions:
+            pred = self.predictors[(m, f["seq"])].predict(f["index"], fr.depth, fr.material)
             atomic_write_bytes(out / "predictions" / m / f"{f['id']}.npy", _npy_bytes(pred))
 
-    it = frame_list
+
+def _render_frames(run: _Run, renderer, writers: dict, video: bool, preview: bool,
+                   progress: bool):  # fmt: skip
+    """Render and write every frame; returns (frame, render) of the preview frame (the middle
+    one of the first sequence) when ``preview``, else None."""
+    write_frame = _FrameWriter(run, writers, video)
+    cam, dist = run.cam, run.p.camera.distortion
+    it = run.frames
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(frame_list, desc=f"synth {p.name}", unit="frame")
+        it = tqdm(run.frames, desc=f"synth {run.p.name}", unit="frame")
     preview_frame = None
     # rendering (open3d + numpy) overlaps with encoding/writing/predictions of the last frame
     with ThreadPoolExecutor(max_workers=1) as pool:
@@ -198,23 +260,23 @@ def generate(
             if pending is not None:
                 pending.result()
             pending = pool.submit(write_frame, f, fr, raw)
-            if (
-                preview
-                and preview_frame is None
-                and f["index"] == len(trajs[f["seq"]]["poses"]) // 2
-            ):
+            middle = f["index"] == len(run.trajs[f["seq"]]["poses"]) // 2
+            if preview and preview_frame is None and middle:
                 preview_frame = (f, fr)
         if pending is not None:
             pending.result()
-    _video_close(videos)
-    tm["frames_s"] = time.perf_counter() - t0
+    _video_close(write_frame.videos)
+    return preview_frame
 
-    # -- GCPs, flight logs, predictions' cards, GT index, world.json --------------------------
-    obs = sensors.gcp_observations(world, frame_list, cam, dist)
+
+def _write_records(run: _Run, writers: dict, areas_used: list[str]) -> None:
+    """GCPs, flight logs, the predictions' model cards, the GT scenes and their index."""
+    p, world, out = run.p, run.world, run.out
+    obs = sensors.gcp_observations(world, run.frames, run.cam, p.camera.distortion)
     sensors.write_gcp_list(world, obs, out / "gcp_list.txt")
     for s in p.sequences:
         sensors.write_flight_log(
-            sensors.flight_log(world, s, trajs[s.name]), out / "flightlog" / f"{s.name}.csv"
+            sensors.flight_log(world, s, run.trajs[s.name]), out / "flightlog" / f"{s.name}.csv"
         )
     for m in p.predictions:
         atomic_write_json(out / "predictions" / m / "model.json", model_card(MODELS[m]))
@@ -222,11 +284,16 @@ def generate(
         w.close()
     write_dataset_index(out / "gt", [scene_id_of(p.name, a) for a in areas_used],
                         name=f"uavid3d-synth-{p.name}", protocol_version=PROTOCOL_VERSION,
-                        extra={"generator": "uavid3d.synth", "seed": int(seed)})  # fmt: skip
+                        extra={"generator": "uavid3d.synth", "seed": int(run.seed)})  # fmt: skip
 
+
+def _world_info(run: _Run, gd: dict, gdem_rel: str, lidar_files: dict, scans: dict) -> dict:
+    """The content of ``world.json``: truth and every parameter."""
+    p, world, cam, trajs = run.p, run.world, run.cam, run.trajs
+    geo, dist = p.geo, p.camera.distortion
     lon_c, lat_c = world.to_lonlat(world.areas[0].cx, world.areas[0].cy)
-    info = {
-        "generator": "uavid3d.synth", "uavid3d_version": __version__, "preset": p.name, "seed": int(seed),
+    return {
+        "generator": "uavid3d.synth", "uavid3d_version": __version__, "preset": p.name, "seed": int(run.seed),
         "parameters": preset_to_dict(p),
         "crs": geo.crs, "vertical_crs": geo.vertical_crs, "vertical_datum": geo.vertical_datum,
         "global_shift": list(world.global_shift),
@@ -253,15 +320,6 @@ def generate(
                   "n_points": {k: int(len(v["xyz"])) for k, v in scans.items()}, **asdict(p.lidar)},
         "predictions": {m: model_card(MODELS[m]) for m in p.predictions},
     }  # fmt: skip
-    atomic_write_json(out / "world.json", _jsonable(info))
-    if preview and preview_frame is not None:
-        from .preview import write_preview
-
-        t0 = time.perf_counter()
-        write_preview(out / "preview.png", world, cam, *preview_frame, scans, gd, renderer=renderer)
-        tm["preview_s"] = time.perf_counter() - t0
-    tm["total_s"] = time.perf_counter() - t_start
-    return out
 
 
 def _video_frame(videos: dict, out: Path, f: dict, p, rgb: np.ndarray) -> None:

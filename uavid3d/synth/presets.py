@@ -217,285 +217,128 @@ def preset_to_dict(p: Preset) -> dict:
 _GERMANY = GeoSpec(lat=52.2105, lon=7.0240, crs="EPSG:25832", vertical_crs="EPSG:7837",
                    vertical_datum="DHHN2016", geoid_offset_m=45.3)  # fmt: skip
 
+
+
+def _romania(lat: float, lon: float, geoid_offset_m: float, crs: str = "EPSG:32635") -> GeoSpec:
+    """A UFO Depth / WildUAV-like site in Romania: UTM, EGM2008 heights."""
+    return GeoSpec(lat=lat, lon=lon, crs=crs, vertical_crs="EPSG:3855", vertical_datum="EGM2008",
+                   geoid_offset_m=geoid_offset_m)  # fmt: skip
+
+
 PRESETS: dict[str, Preset] = {}
 
 
-def _add(p: Preset):
+def _add(**fields) -> None:
+    p = Preset(**fields)
     PRESETS[p.name] = p
 
 
 _add(
-    Preset(
-        name="flat-urban",
-        description="UAVid Germany-like: flat suburb, gabled houses and blocks, 45 deg pitch, 40-50 m AGL",
-        geo=_GERMANY,
-        terrain=TerrainSpec(
-            base_height_m=41.0,
-            hill_amplitude_m=1.2,
-            hill_wavelength_m=600.0,
-            roughness_m=0.2,
-            grid_m=4.0,
-        ),
-        areas=(
-            AreaSpec("a", layout="grid", half_size_m=330.0, settlement_m=250.0),
-            AreaSpec(
-                "b",
-                offset_m=(1450.0, 700.0),
-                layout="grid",
-                half_size_m=280.0,
-                settlement_m=200.0,
-                block_m=95.0,
-                large_building_prob=0.2,
-            ),
-        ),
-        sequences=(
-            SequenceSpec("seq1", "a", "forward", agl_m=45.0, offset_m=(0.0, -20.0)),
-            SequenceSpec("seq2", "a", "orbit", agl_m=48.0, offset_m=(10.0, 15.0)),
-            SequenceSpec("seq3", "b", "forward", agl_m=42.0),
-        ),
-        lidar=LidarSpec(formats=("laz",)),
-    )
+    name="flat-urban",
+    description="UAVid Germany-like: flat suburb, gabled houses and blocks, 45 deg pitch, 40-50 m AGL",
+    geo=_GERMANY,
+    terrain=TerrainSpec(base_height_m=41.0, hill_amplitude_m=1.2, hill_wavelength_m=600.0, roughness_m=0.2, grid_m=4.0),
+    areas=(
+        AreaSpec("a", layout="grid", half_size_m=330.0, settlement_m=250.0),
+        AreaSpec("b", offset_m=(1450.0, 700.0), layout="grid", half_size_m=280.0,
+                 settlement_m=200.0, block_m=95.0, large_building_prob=0.2),  # fmt: skip
+    ),
+    sequences=(
+        SequenceSpec("seq1", "a", "forward", agl_m=45.0, offset_m=(0.0, -20.0)),
+        SequenceSpec("seq2", "a", "orbit", agl_m=48.0, offset_m=(10.0, 15.0)),
+        SequenceSpec("seq3", "b", "forward", agl_m=42.0),
+    ),
+    lidar=LidarSpec(formats=("laz",)),
 )
 
 _add(
-    Preset(
-        name="hilly-mixed",
-        description="UFO Depth Oveselu-like: hills with 10-20 deg slopes, village, fields, forest",
-        geo=GeoSpec(
-            lat=45.0821,
-            lon=24.0433,
-            crs="EPSG:32635",
-            vertical_crs="EPSG:3855",
-            vertical_datum="EGM2008",
-            geoid_offset_m=38.4,
-        ),
-        terrain=TerrainSpec(
-            base_height_m=310.0,
-            hill_amplitude_m=11.5,
-            hill_wavelength_m=420.0,
-            roughness_m=0.4,
-            grid_m=3.0,
-        ),
-        areas=(
-            AreaSpec(
-                "a",
-                layout="village",
-                half_size_m=380.0,
-                settlement_m=170.0,
-                block_m=60.0,
-                house_prob=0.7,
-                large_building_prob=0.03,
-                garden_trees_per_ha=14.0,
-                forest_patches=4,
-                forest_radius_m=75.0,
-                conifer_frac=0.15,
-            ),
-            AreaSpec(
-                "b",
-                offset_m=(-1300.0, 900.0),
-                layout="village",
-                half_size_m=300.0,
-                settlement_m=120.0,
-                block_m=60.0,
-                house_prob=0.6,
-                forest_patches=3,
-            ),
-        ),
-        sequences=(
-            SequenceSpec("seq1", "a", "forward", agl_m=50.0, offset_m=(0.0, -30.0)),
-            SequenceSpec("seq2", "a", "orbit", agl_m=52.0, offset_m=(30.0, 20.0)),
-            SequenceSpec("seq3", "b", "forward", agl_m=50.0),
-        ),
-        gdem=GdemSpec(noise_m=1.8),
-    )
+    name="hilly-mixed",
+    description="UFO Depth Oveselu-like: hills with 10-20 deg slopes, village, fields, forest",
+    geo=_romania(lat=45.0821, lon=24.0433, geoid_offset_m=38.4),
+    terrain=TerrainSpec(base_height_m=310.0, hill_amplitude_m=11.5, hill_wavelength_m=420.0, roughness_m=0.4, grid_m=3.0),
+    areas=(
+        AreaSpec("a", layout="village", half_size_m=380.0, settlement_m=170.0, block_m=60.0,
+                 house_prob=0.7, large_building_prob=0.03, garden_trees_per_ha=14.0,
+                 forest_patches=4, forest_radius_m=75.0, conifer_frac=0.15),  # fmt: skip
+        AreaSpec("b", offset_m=(-1300.0, 900.0), layout="village", half_size_m=300.0,
+                 settlement_m=120.0, block_m=60.0, house_prob=0.6, forest_patches=3),  # fmt: skip
+    ),
+    sequences=(
+        SequenceSpec("seq1", "a", "forward", agl_m=50.0, offset_m=(0.0, -30.0)),
+        SequenceSpec("seq2", "a", "orbit", agl_m=52.0, offset_m=(30.0, 20.0)),
+        SequenceSpec("seq3", "b", "forward", agl_m=50.0),
+    ),
+    gdem=GdemSpec(noise_m=1.8),
 )
 
 _add(
-    Preset(
-        name="flat-shallow",
-        description="UFO Depth Chilia-like: flat delta village and fields at a shallow pitch, depths 50-250 m",
-        geo=GeoSpec(
-            lat=45.4190,
-            lon=29.2770,
-            crs="EPSG:32635",
-            vertical_crs="EPSG:3855",
-            vertical_datum="EGM2008",
-            geoid_offset_m=29.6,
-        ),
-        terrain=TerrainSpec(
-            base_height_m=3.0,
-            hill_amplitude_m=0.6,
-            hill_wavelength_m=800.0,
-            roughness_m=0.15,
-            grid_m=5.0,
-        ),
-        areas=(
-            AreaSpec(
-                "a",
-                layout="rural",
-                half_size_m=520.0,
-                settlement_m=230.0,
-                block_m=70.0,
-                house_prob=0.75,
-                large_building_prob=0.04,
-                garden_trees_per_ha=12.0,
-                forest_patches=2,
-                forest_radius_m=70.0,
-                conifer_frac=0.05,
-            ),
-            AreaSpec(
-                "b",
-                offset_m=(1700.0, -900.0),
-                layout="rural",
-                half_size_m=450.0,
-                settlement_m=160.0,
-                forest_patches=1,
-            ),
-        ),
-        sequences=(
-            SequenceSpec(
-                "seq1",
-                "a",
-                "forward",
-                agl_m=62.0,
-                pitch_deg=30.0,
-                speed_mps=6.0,
-                offset_m=(0.0, -150.0),
-            ),
-            SequenceSpec(
-                "seq2",
-                "a",
-                "forward",
-                agl_m=60.0,
-                pitch_deg=31.0,
-                speed_mps=6.0,
-                heading_deg=None,
-                offset_m=(-60.0, -130.0),
-                curve_deg=25.0,
-            ),
-            SequenceSpec(
-                "seq3",
-                "b",
-                "forward",
-                agl_m=62.0,
-                pitch_deg=30.0,
-                speed_mps=6.0,
-                offset_m=(0.0, -120.0),
-            ),
-        ),
-        depth_range=(50.0, 250.0),
-    )
+    name="flat-shallow",
+    description="UFO Depth Chilia-like: flat delta village and fields at a shallow pitch, depths 50-250 m",
+    geo=_romania(lat=45.4190, lon=29.2770, geoid_offset_m=29.6),
+    terrain=TerrainSpec(base_height_m=3.0, hill_amplitude_m=0.6, hill_wavelength_m=800.0, roughness_m=0.15, grid_m=5.0),
+    areas=(
+        AreaSpec("a", layout="rural", half_size_m=520.0, settlement_m=230.0, block_m=70.0,
+                 house_prob=0.75, large_building_prob=0.04, garden_trees_per_ha=12.0,
+                 forest_patches=2, forest_radius_m=70.0, conifer_frac=0.05),  # fmt: skip
+        AreaSpec("b", offset_m=(1700.0, -900.0), layout="rural", half_size_m=450.0,
+                 settlement_m=160.0, forest_patches=1),  # fmt: skip
+    ),
+    sequences=(
+        SequenceSpec("seq1", "a", "forward", agl_m=62.0, pitch_deg=30.0, speed_mps=6.0,
+                     offset_m=(0.0, -150.0)),  # fmt: skip
+        SequenceSpec("seq2", "a", "forward", agl_m=60.0, pitch_deg=31.0, speed_mps=6.0,
+                     heading_deg=None, offset_m=(-60.0, -130.0), curve_deg=25.0),  # fmt: skip
+        SequenceSpec("seq3", "b", "forward", agl_m=62.0, pitch_deg=30.0, speed_mps=6.0,
+                     offset_m=(0.0, -120.0)),  # fmt: skip
+    ),
+    depth_range=(50.0, 250.0),
 )
 
 _add(
-    Preset(
-        name="hilly-lake",
-        description="WildUAV-like: low flight over hills, a lake, forest and meadows, few buildings",
-        geo=GeoSpec(
-            lat=46.7712,
-            lon=23.5897,
-            crs="EPSG:32634",
-            vertical_crs="EPSG:3855",
-            vertical_datum="EGM2008",
-            geoid_offset_m=40.9,
-        ),
-        terrain=TerrainSpec(
-            base_height_m=420.0,
-            hill_amplitude_m=10.5,
-            hill_wavelength_m=380.0,
-            roughness_m=0.45,
-            grid_m=3.0,
-        ),
-        areas=(
-            AreaSpec(
-                "a",
-                layout="wild",
-                half_size_m=360.0,
-                settlement_m=120.0,
-                block_m=70.0,
-                house_prob=0.35,
-                large_building_prob=0.0,
-                garden_trees_per_ha=10.0,
-                forest_patches=5,
-                forest_radius_m=80.0,
-                conifer_frac=0.4,
-                field_trees_per_ha=7.0,
-                parked_car_prob=0.05,
-                lake=True,
-                lake_radius_m=100.0,
-                default_cover="meadow",
-            ),
-            AreaSpec(
-                "b",
-                offset_m=(1100.0, 1100.0),
-                layout="wild",
-                half_size_m=300.0,
-                settlement_m=80.0,
-                house_prob=0.3,
-                forest_patches=4,
-                conifer_frac=0.5,
-                field_trees_per_ha=7.0,
-                default_cover="meadow",
-            ),
-        ),
-        sequences=(
-            SequenceSpec(
-                "seq1",
-                "a",
-                "forward",
-                agl_m=32.0,
-                pitch_deg=38.0,
-                speed_mps=4.0,
-                heading_deg=0.0,  # toward the lake, from its southern shore
-                offset_m=(0.0, -185.0),
-            ),
-            SequenceSpec("seq2", "a", "orbit", agl_m=35.0, pitch_deg=40.0, offset_m=(0.0, -118.0)),
-            SequenceSpec("seq3", "b", "forward", agl_m=33.0, pitch_deg=38.0, speed_mps=4.0),
-        ),
-        gdem=GdemSpec(noise_m=2.0),
-    )
+    name="hilly-lake",
+    description="WildUAV-like: low flight over hills, a lake, forest and meadows, few buildings",
+    geo=_romania(lat=46.7712, lon=23.5897, geoid_offset_m=40.9, crs="EPSG:32634"),
+    terrain=TerrainSpec(base_height_m=420.0, hill_amplitude_m=10.5, hill_wavelength_m=380.0, roughness_m=0.45, grid_m=3.0),
+    areas=(
+        AreaSpec("a", layout="wild", half_size_m=360.0, settlement_m=120.0, block_m=70.0,
+                 house_prob=0.35, large_building_prob=0.0, garden_trees_per_ha=10.0,
+                 forest_patches=5, forest_radius_m=80.0, conifer_frac=0.4,
+                 field_trees_per_ha=7.0, parked_car_prob=0.05, lake=True, lake_radius_m=100.0,
+                 default_cover="meadow"),  # fmt: skip
+        AreaSpec("b", offset_m=(1100.0, 1100.0), layout="wild", half_size_m=300.0,
+                 settlement_m=80.0, house_prob=0.3, forest_patches=4, conifer_frac=0.5,
+                 field_trees_per_ha=7.0, default_cover="meadow"),  # fmt: skip
+    ),
+    sequences=(
+        # toward the lake, from its southern shore
+        SequenceSpec("seq1", "a", "forward", agl_m=32.0, pitch_deg=38.0, speed_mps=4.0,
+                     heading_deg=0.0, offset_m=(0.0, -185.0)),  # fmt: skip
+        SequenceSpec("seq2", "a", "orbit", agl_m=35.0, pitch_deg=40.0, offset_m=(0.0, -118.0)),
+        SequenceSpec("seq3", "b", "forward", agl_m=33.0, pitch_deg=38.0, speed_mps=4.0),
+    ),
+    gdem=GdemSpec(noise_m=2.0),
 )
 
 _add(
-    Preset(
-        name="tiny",
-        description="small flat-urban world for unit tests (96x192 px, 4 frames per sequence)",
-        geo=_GERMANY,
-        terrain=TerrainSpec(
-            base_height_m=41.0,
-            hill_amplitude_m=1.0,
-            hill_wavelength_m=400.0,
-            roughness_m=0.2,
-            grid_m=4.0,
-        ),
-        areas=(
-            AreaSpec(
-                "a",
-                layout="grid",
-                half_size_m=150.0,
-                settlement_m=120.0,
-                block_m=70.0,
-                forest_patches=0,
-            ),
-            AreaSpec(
-                "b",
-                offset_m=(520.0, 160.0),
-                layout="grid",
-                half_size_m=120.0,
-                settlement_m=90.0,
-                forest_patches=0,
-            ),
-        ),
-        sequences=(
-            SequenceSpec("seq1", "a", "forward", frames=4, offset_m=(0.0, -20.0)),
-            SequenceSpec("seq2", "a", "orbit", frames=4, agl_m=48.0),
-            SequenceSpec("seq3", "b", "forward", frames=4),
-        ),
-        camera=CameraSpec(size=(96, 192)),
-        lidar=LidarSpec(density_per_m2=1.5, tile_size_m=200.0, formats=("las", "laz")),
-        gdem=GdemSpec(margin_m=60.0),
-        gcp=GcpSpec(per_area=5, min_views=2),
-    )
+    name="tiny",
+    description="small flat-urban world for unit tests (96x192 px, 4 frames per sequence)",
+    geo=_GERMANY,
+    terrain=TerrainSpec(base_height_m=41.0, hill_amplitude_m=1.0, hill_wavelength_m=400.0, roughness_m=0.2, grid_m=4.0),
+    areas=(
+        AreaSpec("a", layout="grid", half_size_m=150.0, settlement_m=120.0, block_m=70.0,
+                 forest_patches=0),  # fmt: skip
+        AreaSpec("b", offset_m=(520.0, 160.0), layout="grid", half_size_m=120.0,
+                 settlement_m=90.0, forest_patches=0),  # fmt: skip
+    ),
+    sequences=(
+        SequenceSpec("seq1", "a", "forward", frames=4, offset_m=(0.0, -20.0)),
+        SequenceSpec("seq2", "a", "orbit", frames=4, agl_m=48.0),
+        SequenceSpec("seq3", "b", "forward", frames=4),
+    ),
+    camera=CameraSpec(size=(96, 192)),
+    lidar=LidarSpec(density_per_m2=1.5, tile_size_m=200.0, formats=("las", "laz")),
+    gdem=GdemSpec(margin_m=60.0),
+    gcp=GcpSpec(per_area=5, min_views=2),
 )
 
 

@@ -190,20 +190,7 @@ class Renderer:
         mat = m.mat[prim]
         part = m.obj[prim]
         mapping = m.mapping[prim]
-        # shading normals: smooth where the mesh has vertex normals
-        nrm = nflat.astype(f32, copy=True)
-        smooth = m.smooth[prim]
-        sm = slice(None) if smooth.all() else np.flatnonzero(smooth)
-        if smooth.any():
-            vn = m.tri_vn[prim[sm]]  # (n, 3, 3)
-            b = bary[sm]
-            ns = (
-                vn[:, 0] * (1 - b[:, 0] - b[:, 1])[:, None]
-                + vn[:, 1] * b[:, 0:1]
-                + vn[:, 2] * b[:, 1:2]
-            )
-            ns /= np.maximum(np.sqrt(np.einsum("ij,ij->i", ns, ns)), 1e-9)[:, None]
-            nrm[sm] = ns
+        nrm = self._shading_normals(prim, bary, nflat)
         dlen = np.sqrt(np.einsum("ij,ij->i", dw, dw))
         dn = dw / dlen[:, None]
         nrm *= np.where(np.einsum("ij,ij->i", nrm, dn) > 0, -1, 1).astype(f32)[:, None]
@@ -239,46 +226,10 @@ class Renderer:
         obj_mat = (mat < 20) & (mat != M.WATER) & (mat != M.TERRAIN)
         fr = np.flatnonzero(obj_mat & (mapping == MAP_FRAME))
         if len(fr):
-            pr = prim[fr]
-            rel = (p[fr] - m.origin[pr]).astype(np.float64)
-            u = np.einsum("ij,ij->i", rel, m.tu[pr])
-            v = np.einsum("ij,ij->i", rel, m.tv[pr])
-            col = self.world.part_color[part[fr]]
-            prm = self.world.part_param[part[fr]]
-            mf = mat[fr]
-            f_ = fp[fr]
-            out = np.empty((len(fr), 3), f32)
-            for mm in np.flatnonzero(np.bincount(mf)):
-                s = np.flatnonzero(mf == mm)
-                if mm == M.WALL:
-                    out[s] = A.wall(u[s], v[s], f_[s], col[s], prm[s])
-                elif mm == M.ROOF_TILES:
-                    out[s] = A.roof_tiles(u[s], v[s], f_[s], col[s])
-                elif mm == M.SOLAR:
-                    out[s] = A.solar(u[s], v[s], f_[s])
-                elif mm in (M.ROOF_FLAT, M.SHED):
-                    out[s] = A.roof_flat(u[s], v[s], f_[s], col[s])
-                else:  # car body, glass, chimney, hvac
-                    out[s] = (
-                        col[s] * (1 + 0.06 * self.bank.sample(1, u[s], v[s], 0.01, f_[s]))[:, None]
-                    )
-            alb[fr] = out
+            alb[fr] = self._frame_albedo(p[fr], prim[fr], mat[fr], part[fr], fp[fr])
         tri = np.flatnonzero(obj_mat & (mapping != MAP_FRAME))
         if len(tri):
-            col = self.world.part_color[part[tri]]
-            mt = mat[tri]
-            fol = np.isin(mt, (M.CANOPY, M.CONIFER, M.BUSH))
-            pt = p[tri].astype(np.float64)
-            for sel, fn in ((np.flatnonzero(fol), "foliage"), (np.flatnonzero(~fol), "generic")):
-                if len(sel) == 0:
-                    continue
-                q = tri[sel]
-                if fn == "foliage":
-                    alb[q] = A.foliage(pt[sel, 0], pt[sel, 1], pt[sel, 2], nrm[q], fp[q], col[sel])
-                else:
-                    alb[q] = A.generic(
-                        pt[sel, 0], pt[sel, 1], pt[sel, 2], nrm[q], fp[q], col[sel], 0.01, 0.25
-                    )
+            self._triplanar_albedo(alb, tri, p, mat, part, nrm, fp)
 
         # lighting: sun with cast shadows, sky ambient
         sun_dir = self.sun.astype(f32)
@@ -300,21 +251,87 @@ class Renderer:
         # specular: water and glass reflect the sky (view dependent, as in real footage)
         s = np.flatnonzero(np.isin(mat, (M.WATER, M.CAR_GLASS, M.CAR_BODY, M.SOLAR)))
         if len(s):
-            cosv = np.clip(-np.einsum("ij,ij->i", nrm[s], dn[s]), 0, 1)
-            fres = 0.03 + 0.97 * (1 - cosv) ** 5
-            rdir = dn[s] + 2 * cosv[:, None] * nrm[s]
-            rdir /= np.maximum(np.sqrt(np.einsum("ij,ij->i", rdir, rdir)), 1e-9)[:, None]
-            sky = self._sky(rdir) * 1.3
-            ms = mat[s]
-            k = np.where(ms == M.WATER, 1.0, 0.6)[:, None]
-            col[s] = col[s] + sky * (
-                fres[:, None] * k + np.where(ms == M.CAR_BODY, 0.02, 0.05)[:, None]
-            )
-            col[s] *= (1 + 0.12 * ripple[s])[:, None]
+            col[s] = self._specular(col[s], nrm[s], dn[s], mat[s], ripple[s])
         # haze over distance
         Tr = np.exp(-(t32 * dlen) / f32(self.spec.visibility_m))[:, None]
         col = col * Tr + (self.haze_rgb * f32(0.9))[None, :] * (1 - Tr)
         return col.astype(f32), mat, nrm
+
+    def _shading_normals(self, prim, bary, nflat):
+        """Shading normals: interpolated where the mesh has vertex normals, else flat."""
+        m = self.mesh
+        nrm = nflat.astype(np.float32, copy=True)
+        smooth = m.smooth[prim]
+        sm = slice(None) if smooth.all() else np.flatnonzero(smooth)
+        if smooth.any():
+            vn = m.tri_vn[prim[sm]]  # (n, 3, 3)
+            b = bary[sm]
+            ns = (
+                vn[:, 0] * (1 - b[:, 0] - b[:, 1])[:, None]
+                + vn[:, 1] * b[:, 0:1]
+                + vn[:, 2] * b[:, 1:2]
+            )
+            ns /= np.maximum(np.sqrt(np.einsum("ij,ij->i", ns, ns)), 1e-9)[:, None]
+            nrm[sm] = ns
+        return nrm
+
+    def _frame_albedo(self, p, prim, mat, part, fp):
+        """Albedo of hits on materials with a texture frame (walls, roofs, cars, ...)."""
+        m, A = self.mesh, self.albedo
+        rel = (p - m.origin[prim]).astype(np.float64)
+        u = np.einsum("ij,ij->i", rel, m.tu[prim])
+        v = np.einsum("ij,ij->i", rel, m.tv[prim])
+        col = self.world.part_color[part]
+        prm = self.world.part_param[part]
+        mf, f_ = mat, fp
+        out = np.empty((len(mat), 3), np.float32)
+        for mm in np.flatnonzero(np.bincount(mf)):
+            s = np.flatnonzero(mf == mm)
+            if mm == M.WALL:
+                out[s] = A.wall(u[s], v[s], f_[s], col[s], prm[s])
+            elif mm == M.ROOF_TILES:
+                out[s] = A.roof_tiles(u[s], v[s], f_[s], col[s])
+            elif mm == M.SOLAR:
+                out[s] = A.solar(u[s], v[s], f_[s])
+            elif mm in (M.ROOF_FLAT, M.SHED):
+                out[s] = A.roof_flat(u[s], v[s], f_[s], col[s])
+            else:  # car body, glass, chimney, hvac
+                out[s] = (
+                    col[s] * (1 + 0.06 * self.bank.sample(1, u[s], v[s], 0.01, f_[s]))[:, None]
+                )
+        return out
+
+    def _triplanar_albedo(self, alb, tri, p, mat, part, nrm, fp):
+        """Albedo of the other object hits ``tri`` (foliage, trunks, hedges), into ``alb``."""
+        A = self.albedo
+        col = self.world.part_color[part[tri]]
+        mt = mat[tri]
+        fol = np.isin(mt, (M.CANOPY, M.CONIFER, M.BUSH))
+        pt = p[tri].astype(np.float64)
+        for sel, fn in ((np.flatnonzero(fol), "foliage"), (np.flatnonzero(~fol), "generic")):
+            if len(sel) == 0:
+                continue
+            q = tri[sel]
+            if fn == "foliage":
+                alb[q] = A.foliage(pt[sel, 0], pt[sel, 1], pt[sel, 2], nrm[q], fp[q], col[sel])
+            else:
+                alb[q] = A.generic(
+                    pt[sel, 0], pt[sel, 1], pt[sel, 2], nrm[q], fp[q], col[sel], 0.01, 0.25
+                )
+
+    def _specular(self, col, nrm, dn, mat, ripple):
+        """Water and glass reflect the sky (view dependent, as in real footage)."""
+        cosv = np.clip(-np.einsum("ij,ij->i", nrm, dn), 0, 1)
+        fres = 0.03 + 0.97 * (1 - cosv) ** 5
+        rdir = dn + 2 * cosv[:, None] * nrm
+        rdir /= np.maximum(np.sqrt(np.einsum("ij,ij->i", rdir, rdir)), 1e-9)[:, None]
+        sky = self._sky(rdir) * 1.3
+        ms = mat
+        k = np.where(ms == M.WATER, 1.0, 0.6)[:, None]
+        # in place on the caller's copy: the same float32 rounding steps as before the split
+        col[:] = col + sky * (fres[:, None] * k + np.where(ms == M.CAR_BODY, 0.02, 0.05)[:, None])
+        col *= (1 + 0.12 * ripple)[:, None]
+        return col
 
     def _camera_post(self, lin, camera: Camera, noise_key):
         H, W = lin.shape[:2]

@@ -91,15 +91,8 @@ def scan_lidar(world, area) -> dict:
         sdir = sdir_all[keep]
         t, prim, _, _ = world.raycast(o, d, "lidar")
         hit = np.flatnonzero(prim >= 0)
-        o, d, ak, t, prim, edge, sdir = (
-            o[hit],
-            d[hit],
-            ak[hit],
-            t[hit].astype(np.float64),
-            prim[hit],
-            edge[hit],
-            sdir[hit],
-        )
+        o, d, ak, t, prim, edge, sdir = (o[hit], d[hit], ak[hit], t[hit].astype(np.float64),
+                                          prim[hit], edge[hit], sdir[hit])  # fmt: skip
         mat = mats[prim]
         xyz = o + d * t[:, None]
         last = np.isin(mat, M.VEGETATION) & (rng.random(len(t)) < spec.veg_last_return_prob)
@@ -126,16 +119,20 @@ def scan_lidar(world, area) -> dict:
                            # adjusted GPS time: strips 10 minutes apart, 60 m/s along track
                            "time": 3.2e8 + k * 600.0 + (xyz_[:, 0] - x0) / 60.0})  # fmt: skip
     res = {key: np.concatenate([c[key] for c in chunks]) for key in chunks[0]}
-    # intensity: a per-class base reflectance, textured
+    res["intensity"] = _intensity(res["mat"], rng)
+    return res
+
+
+def _intensity(mat: np.ndarray, rng) -> np.ndarray:
+    """uint16 intensity: a per-class base reflectance, textured."""
     refl = np.full(M.N_MATERIALS, 0.25)
     refl[M.TERRAIN] = 0.3
     refl[list(M.VEGETATION)] = 0.45
     refl[list(M.BUILDING)] = 0.2
     refl[M.WATER] = 0.03
     refl[list(M.VEHICLE)] = 0.15
-    res["intensity"] = np.clip(refl[res["mat"]] * rng.uniform(0.7, 1.3, len(res["mat"])) * 65535,
-                               0, 65535).astype(np.uint16)  # fmt: skip
-    return res
+    return np.clip(refl[mat] * rng.uniform(0.7, 1.3, len(mat)) * 65535,
+                   0, 65535).astype(np.uint16)  # fmt: skip
 
 
 def _las_crs(world):

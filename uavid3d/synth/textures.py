@@ -252,118 +252,153 @@ class Albedo:
             xs, ys, f = x[s], y[s], fp[s]
             mc = mac[s]
             if m in (M.ASPHALT, M.PARKING):
-                det = self._tex(1, xs, ys, 0.006, f)
-                base = self.ground[m] * (1 + 0.24 * det + 0.12 * mc)[:, None]
-                if m == M.ASPHALT:
-                    a, c, hw, mk, sw = (
-                        road[k][s] for k in ("along", "across", "hw", "marked", "sw")
-                    )
-                    ac = np.abs(c)
-                    # tyre tracks: darker, smoother bands in each lane
-                    lane = np.abs(ac - hw / 2)
-                    tyre = np.clip(1 - np.abs(lane - 0.8) / 0.35, 0, 1)
-                    base *= (1 - 0.10 * tyre)[:, None]
-                    # dashed centre line (3 m dash, 6 m gap) and solid edge lines on marked roads
-                    cen = pulse_aa(ac + 0.06, 1e6, 0.12, f) * pulse_aa(a, 9.0, 3.0, f)
-                    edge = pulse_aa(ac - (hw - 0.45), 1e6, 0.14, f)
-                    line = np.clip(cen + edge, 0, 1) * mk
-                    paint = srgb_to_linear((212, 212, 204)) * (1 + 0.08 * det[:, None])
-                    base = base * (1 - line[:, None]) + paint * line[:, None]
-                    # kerb stones where a sidewalk follows
-                    kerb = pulse_aa(ac - (hw - 0.16), 1e6, 0.16, f) * (sw > 0)
-                    base = (
-                        base * (1 - kerb[:, None]) + srgb_to_linear((175, 172, 165)) * kerb[:, None]
-                    )
-                    # repaired patches and cracks
-                    patch = np.clip((mc - 1.1) * 3, 0, 1) * 0.2
-                    crack = (
-                        (np.abs(self._tex(0, xs, ys, 0.05, f, 0.6)) < 0.05) * fade(f, 0.05) * 0.3
-                    )
-                    base *= (1 - patch - crack)[:, None]
-                else:
-                    a, c = (road[k][s] for k in ("along", "across"))
-                    line = pulse_aa(xs * 0 + parcel["lot_u"][s], 2.6, 0.12, f) * (
-                        1 - pulse_aa(parcel["lot_v"][s], 5.6, 0.6, f))  # fmt: skip
-                    paint = srgb_to_linear((214, 214, 206))
-                    base = base * (1 - line[:, None]) + paint * line[:, None]
+                fn = self._paved
             elif m == M.SIDEWALK or m == M.PAVEMENT:
-                a, c = (road[k][s] for k in ("along", "across"))
-                tile = 0.30 if m == M.SIDEWALK else 0.20
-                tw = 0.30 if m == M.SIDEWALK else 0.10
-                ja = pulse_aa(a, tile, 0.015, f)
-                jc = pulse_aa(c + 0.5 * tile * (np.floor(a / tile) % 2), tw, 0.015, f)
-                joint = np.clip(ja + jc, 0, 1)
-                tv = (hash01(np.floor(a / tile), np.floor(c / tw), 11) - 0.5) * fade(f, tile)
-                det = self._tex(1, xs, ys, 0.006, f)
-                base = self.ground[m] * (1 + 0.14 * det + 0.22 * tv + 0.10 * mc)[:, None]
-                base *= (1 - 0.35 * joint)[:, None]
+                fn = self._paving
             elif m in (M.LAWN, M.MEADOW, M.FOREST_FLOOR):
-                # blades and clumps (cm-dm), patches (m), dry/lush areas (tens of m)
-                det = self._tex(3, xs, ys, 0.02, f)
-                clump = self._tex(2, xs, ys, 0.06, f, 1.9)
-                dry = np.clip(0.8 * mc + 0.3 * clump, -1.5, 1.5)
-                # each garden / lot its own shade of green
-                lot = (
-                    hash01(np.floor(parcel["lot_u"][s] / 17), np.floor(parcel["lot_v"][s] / 23), 9)
-                    - 0.5
-                ) * (m == M.LAWN)
-                col = (
-                    self.ground[m][None, :]
-                    * (1 + 0.38 * det + 0.18 * clump + 0.12 * mc + 0.25 * lot)[:, None]
-                )
-                mix = np.clip(dry * 0.5, 0, 0.7)[:, None]
-                col = (
-                    col * (1 - mix)
-                    + srgb_to_linear((138, 128, 78))[None, :] * (1 + 0.3 * det)[:, None] * mix
-                )
-                if m == M.LAWN:
-                    # faint mowing stripes on some lots
-                    lu, lv = parcel["lot_u"][s], parcel["lot_v"][s]
-                    iu, iv = np.floor(lu / 22), np.floor(lv / 28)
-                    ang = parcel["lot_angle"][s] + np.pi / 2 * np.round(hash01(iu, iv, 3))
-                    t = xs * np.cos(ang) + ys * np.sin(ang)
-                    on = hash01(iu, iv, 4) < 0.4
-                    col *= (1 + 0.05 * on * (2 * pulse_aa(t, 2.4, 1.2, f) - 1))[:, None]
-                if m == M.MEADOW:
-                    spk = np.clip(det - 0.6, 0, 1)
-                    col = col + spk[:, None] * srgb_to_linear((190, 180, 120))[None, :] * 0.5
-                if m == M.FOREST_FLOOR:
-                    col *= (0.8 + 0.3 * clump)[:, None]
-                base = col
+                fn = self._grass
             elif m == M.FIELD:
-                crop = parcel["crop"][s]
-                col = self.crops[crop]
-                pa = parcel["row_t"][s]
-                period = parcel["row_period"][s]
-                rows = 2 * pulse_aa(pa, period, 0.5 * period, f) - 1
-                tram = pulse_aa(parcel["row_t"][s], 18.0, 0.35, f) + pulse_aa(
-                    parcel["row_t"][s] - 1.9, 18.0, 0.35, f)  # fmt: skip
-                det = self._tex(1, xs, ys, 0.008, f)
-                col = col * (1 + 0.22 * rows * fade(f, period) + 0.3 * det + 0.2 * mc)[:, None]
-                col *= (1 - 0.3 * np.clip(tram, 0, 1))[:, None]
-                base = col
+                fn = self._field
             elif m == M.GCP_TARGET:
-                q = parcel["gcp_q"][s]
-                det = np.zeros(len(s), np.float32)
-                base = np.where(q[:, None] > 0.5, srgb_to_linear((235, 235, 230)),
-                                srgb_to_linear((20, 20, 22))) * (1 + 0.05 * det)[:, None]  # fmt: skip
+                fn = self._gcp_target
             elif m == M.TRACK:
-                c = road["across"][s]
-                hw = road["hw"][s]
-                rut = pulse_aa(np.abs(c) - 0.55, 1e6, 0.35, f)
-                det = self._tex(1, xs, ys, 0.008, f)
-                grassy = np.clip(1 - np.abs(c) / 0.3, 0, 1) * 0.6 + np.clip(
-                    (np.abs(c) - hw + 0.5) * 1.5, 0, 1)  # fmt: skip
-                col = self.ground[m][None, :] * (1 + 0.3 * det + 0.12 * mc)[:, None]
-                col *= (1 - 0.25 * rut)[:, None]
-                g = np.clip(grassy, 0, 1)[:, None]
-                base = col * (1 - g) + self.ground[M.MEADOW][None, :] * (1 + 0.3 * det)[:, None] * g
+                fn = self._track
             else:  # SOIL, GRAVEL, SAND and anything else: granular
-                det = self._tex(1, xs, ys, 0.007, f)
-                base = self.ground.get(int(m), self.ground[M.SOIL])[None, :] * (
-                    1 + 0.3 * det + 0.15 * mc)[:, None]  # fmt: skip
-            out[s] = base
+                fn = self._granular
+            out[s] = fn(m, s, xs, ys, f, mc, road, parcel)
         return np.clip(out, 0.0, 1.5)
+
+    def _paved(self, m, s, xs, ys, f, mc, road, parcel):
+        """Asphalt (tyre tracks, markings, kerbs, patches) and parking lots (bay lines)."""
+        det = self._tex(1, xs, ys, 0.006, f)
+        base = self.ground[m] * (1 + 0.24 * det + 0.12 * mc)[:, None]
+        if m == M.ASPHALT:
+            a, c, hw, mk, sw = (
+                road[k][s] for k in ("along", "across", "hw", "marked", "sw")
+            )
+            ac = np.abs(c)
+            # tyre tracks: darker, smoother bands in each lane
+            lane = np.abs(ac - hw / 2)
+            tyre = np.clip(1 - np.abs(lane - 0.8) / 0.35, 0, 1)
+            base *= (1 - 0.10 * tyre)[:, None]
+            # dashed centre line (3 m dash, 6 m gap) and solid edge lines on marked roads
+            cen = pulse_aa(ac + 0.06, 1e6, 0.12, f) * pulse_aa(a, 9.0, 3.0, f)
+            edge = pulse_aa(ac - (hw - 0.45), 1e6, 0.14, f)
+            line = np.clip(cen + edge, 0, 1) * mk
+            paint = srgb_to_linear((212, 212, 204)) * (1 + 0.08 * det[:, None])
+            base = base * (1 - line[:, None]) + paint * line[:, None]
+            # kerb stones where a sidewalk follows
+            kerb = pulse_aa(ac - (hw - 0.16), 1e6, 0.16, f) * (sw > 0)
+            base = (
+                base * (1 - kerb[:, None]) + srgb_to_linear((175, 172, 165)) * kerb[:, None]
+            )
+            # repaired patches and cracks
+            patch = np.clip((mc - 1.1) * 3, 0, 1) * 0.2
+            crack = (
+                (np.abs(self._tex(0, xs, ys, 0.05, f, 0.6)) < 0.05) * fade(f, 0.05) * 0.3
+            )
+            base *= (1 - patch - crack)[:, None]
+        else:
+            a, c = (road[k][s] for k in ("along", "across"))
+            line = pulse_aa(xs * 0 + parcel["lot_u"][s], 2.6, 0.12, f) * (
+                1 - pulse_aa(parcel["lot_v"][s], 5.6, 0.6, f))  # fmt: skip
+            paint = srgb_to_linear((214, 214, 206))
+            base = base * (1 - line[:, None]) + paint * line[:, None]
+        return base
+
+    def _paving(self, m, s, xs, ys, f, mc, road, parcel):
+        """Sidewalk and pavement tiles with joints."""
+        a, c = (road[k][s] for k in ("along", "across"))
+        tile = 0.30 if m == M.SIDEWALK else 0.20
+        tw = 0.30 if m == M.SIDEWALK else 0.10
+        ja = pulse_aa(a, tile, 0.015, f)
+        jc = pulse_aa(c + 0.5 * tile * (np.floor(a / tile) % 2), tw, 0.015, f)
+        joint = np.clip(ja + jc, 0, 1)
+        tv = (hash01(np.floor(a / tile), np.floor(c / tw), 11) - 0.5) * fade(f, tile)
+        det = self._tex(1, xs, ys, 0.006, f)
+        base = self.ground[m] * (1 + 0.14 * det + 0.22 * tv + 0.10 * mc)[:, None]
+        base *= (1 - 0.35 * joint)[:, None]
+        return base
+
+    def _grass(self, m, s, xs, ys, f, mc, road, parcel):
+        """Lawn, meadow and forest floor: blades, clumps, dry patches, mowing stripes."""
+        # blades and clumps (cm-dm), patches (m), dry/lush areas (tens of m)
+        det = self._tex(3, xs, ys, 0.02, f)
+        clump = self._tex(2, xs, ys, 0.06, f, 1.9)
+        dry = np.clip(0.8 * mc + 0.3 * clump, -1.5, 1.5)
+        # each garden / lot its own shade of green
+        lot = (
+            hash01(np.floor(parcel["lot_u"][s] / 17), np.floor(parcel["lot_v"][s] / 23), 9)
+            - 0.5
+        ) * (m == M.LAWN)
+        col = (
+            self.ground[m][None, :]
+            * (1 + 0.38 * det + 0.18 * clump + 0.12 * mc + 0.25 * lot)[:, None]
+        )
+        mix = np.clip(dry * 0.5, 0, 0.7)[:, None]
+        col = (
+            col * (1 - mix)
+            + srgb_to_linear((138, 128, 78))[None, :] * (1 + 0.3 * det)[:, None] * mix
+        )
+        if m == M.LAWN:
+            # faint mowing stripes on some lots
+            lu, lv = parcel["lot_u"][s], parcel["lot_v"][s]
+            iu, iv = np.floor(lu / 22), np.floor(lv / 28)
+            ang = parcel["lot_angle"][s] + np.pi / 2 * np.round(hash01(iu, iv, 3))
+            t = xs * np.cos(ang) + ys * np.sin(ang)
+            on = hash01(iu, iv, 4) < 0.4
+            col *= (1 + 0.05 * on * (2 * pulse_aa(t, 2.4, 1.2, f) - 1))[:, None]
+        if m == M.MEADOW:
+            spk = np.clip(det - 0.6, 0, 1)
+            col = col + spk[:, None] * srgb_to_linear((190, 180, 120))[None, :] * 0.5
+        if m == M.FOREST_FLOOR:
+            col *= (0.8 + 0.3 * clump)[:, None]
+        base = col
+        return base
+
+    def _field(self, m, s, xs, ys, f, mc, road, parcel):
+        """Field parcels: crop rows and tramlines."""
+        crop = parcel["crop"][s]
+        col = self.crops[crop]
+        pa = parcel["row_t"][s]
+        period = parcel["row_period"][s]
+        rows = 2 * pulse_aa(pa, period, 0.5 * period, f) - 1
+        tram = pulse_aa(parcel["row_t"][s], 18.0, 0.35, f) + pulse_aa(
+            parcel["row_t"][s] - 1.9, 18.0, 0.35, f)  # fmt: skip
+        det = self._tex(1, xs, ys, 0.008, f)
+        col = col * (1 + 0.22 * rows * fade(f, period) + 0.3 * det + 0.2 * mc)[:, None]
+        col *= (1 - 0.3 * np.clip(tram, 0, 1))[:, None]
+        base = col
+        return base
+
+    def _gcp_target(self, m, s, xs, ys, f, mc, road, parcel):
+        """A GCP target: black and white quarters."""
+        q = parcel["gcp_q"][s]
+        det = np.zeros(len(s), np.float32)
+        base = np.where(q[:, None] > 0.5, srgb_to_linear((235, 235, 230)),
+                        srgb_to_linear((20, 20, 22))) * (1 + 0.05 * det)[:, None]  # fmt: skip
+        return base
+
+    def _track(self, m, s, xs, ys, f, mc, road, parcel):
+        """Dirt track: ruts and a grassy middle."""
+        c = road["across"][s]
+        hw = road["hw"][s]
+        rut = pulse_aa(np.abs(c) - 0.55, 1e6, 0.35, f)
+        det = self._tex(1, xs, ys, 0.008, f)
+        grassy = np.clip(1 - np.abs(c) / 0.3, 0, 1) * 0.6 + np.clip(
+            (np.abs(c) - hw + 0.5) * 1.5, 0, 1)  # fmt: skip
+        col = self.ground[m][None, :] * (1 + 0.3 * det + 0.12 * mc)[:, None]
+        col *= (1 - 0.25 * rut)[:, None]
+        g = np.clip(grassy, 0, 1)[:, None]
+        base = col * (1 - g) + self.ground[M.MEADOW][None, :] * (1 + 0.3 * det)[:, None] * g
+        return base
+
+    def _granular(self, m, s, xs, ys, f, mc, road, parcel):
+        """Soil, gravel, sand and anything else: granular."""
+        det = self._tex(1, xs, ys, 0.007, f)
+        base = self.ground.get(int(m), self.ground[M.SOIL])[None, :] * (
+            1 + 0.3 * det + 0.15 * mc)[:, None]  # fmt: skip
+        return base
 
     def water(self, x, y, fp):
         rip = self._tex(0, x, y, 0.05, fp, 0.2)

@@ -12,21 +12,19 @@
 
 Each step is the library function the corresponding command runs; the demo only chains them.
 Steps whose outputs exist are reused (the builder's own records decide for builds), so an
-interrupted demo resumes.
+interrupted demo resumes. The HTML report: :mod:`.report`.
 """
 
 from __future__ import annotations
 
-import base64
-import html
-import json
 import shlex
 import time
 from pathlib import Path
 
-from .errors import InputError
+from ..errors import InputError
+from .report import write_report
 
-__all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FRAMES", "DEMO_SIZE", "register"]
+__all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FRAMES", "DEMO_SIZE"]
 
 DEMO_PRESETS = ("flat-urban", "hilly-mixed", "flat-shallow", "hilly-lake")
 QUICK_PRESETS = ("tiny",)
@@ -48,7 +46,7 @@ DEMO_FUSION_UPSAMPLE = 1
 
 def recipes_dir() -> Path:
     """The repository's ``recipes/`` folder (the demo runs from a clone)."""
-    d = Path(__file__).resolve().parents[1] / "recipes" / "synthetic"
+    d = Path(__file__).resolve().parents[2] / "recipes" / "synthetic"
     if not d.is_dir():
         raise InputError(f"{d}: missing; run the demo from a clone of the uavid3d repository")
     return d
@@ -60,9 +58,9 @@ def _log(msg: str) -> None:
 
 def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size, fusion_upsample=None) -> dict:
     """One preset: synthesize it (unless done) and build its scenes; runs in a worker process."""
-    from .builder.pipeline import run_build
-    from .builder.recipe import load_recipes
-    from .synth import generate
+    from ..builder.pipeline import run_build
+    from ..builder.recipe import load_recipes
+    from ..synth import generate
 
     raw = out / "raw" / p
     timings: dict[str, float] = {}
@@ -89,7 +87,7 @@ def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size, fus
 def _evaluate_scene(scene_dir: str, raw: str, out: str, calibrations: dict[str, str]) -> dict:
     """Every demo method on both models' predictions for one built scene (one worker task:
     the two models share the scene's GDEM tile cache, so they run one after the other)."""
-    from .evaluate import evaluate
+    from ..bench.evaluate import evaluate
 
     timings, dirs = {}, {}
     scene = Path(scene_dir).name
@@ -122,9 +120,6 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     worker process per preset or scene (``workers``, default the number of cores)."""
     import os
 
-    from .bench import leaderboard
-    from .calibrate import calibrate
-
     out = Path(out).resolve()
     presets = tuple(presets or (QUICK_PRESETS if quick else DEMO_PRESETS))
     if not quick:  # --quick keeps the tiny preset's own frames and size
@@ -133,23 +128,46 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     n_workers = workers or os.cpu_count() or 1
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
-
-    # 1-2. the synthetic world and the builder (from the raw inputs only), a preset per worker
     raw = {p: out / "raw" / p for p in presets}
+    # 1-2. the synthetic world and the builder (from the raw inputs only), a preset per worker
+    fu = None if quick else DEMO_FUSION_UPSAMPLE
+    datasets, build_info = _synth_and_build_all(presets, out, seed, frames, size, fu, n_workers,
+                                                timings)  # fmt: skip
+    # 3. calibration (fixed scaling, on flat-urban like the paper's Germany val) and evaluation
+    cals = _calibrate(presets, out, raw, datasets)
+    results = _evaluate_all(presets, out, raw, datasets, cals, n_workers, timings)
+    # 4. leaderboard and report
+    _leaderboard(out / "leaderboard", results, quick, seed, presets, frames, size)
+    timings["total"] = round(time.perf_counter() - t_start, 1)
+    report = write_report(out, results, datasets, build_info, timings)
+    _log(f"done in {timings['total']} s: {report}")
+    return report
+
+
+def _synth_and_build_all(presets, out: Path, seed: int, frames, size, fusion_upsample,
+                         n_workers: int, timings: dict) -> tuple[dict[str, list[Path]], dict]:  # fmt: skip
+    """Every preset through :func:`_synth_and_build`, one worker each; returns the built scene
+    folders per preset and the build stages per scene."""
     datasets: dict[str, list[Path]] = {}
     build_info: dict[str, dict] = {}
     t0 = time.perf_counter()
     with _pool(min(n_workers, len(presets))) as pool:
-        fu = None if quick else DEMO_FUSION_UPSAMPLE
-        futs = [pool.submit(_synth_and_build, p, out, seed, frames, size, fu) for p in presets]
+        futs = [pool.submit(_synth_and_build, p, out, seed, frames, size, fusion_upsample)
+                for p in presets]  # fmt: skip
         for f in futs:
             r = f.result()
             datasets[r["preset"]] = [Path(d) for d in r["datasets"]]
             build_info.update(r["stages"])
             timings.update(r["timings"])
     timings["synth + build (parallel)"] = round(time.perf_counter() - t0, 1)
+    return datasets, build_info
 
-    # 3. calibration (fixed scaling, on flat-urban like the paper's Germany val) and evaluation
+
+def _calibrate(presets, out: Path, raw: dict, datasets: dict) -> dict[str, str]:
+    """Fixed scaling of each model, calibrated on :data:`CALIBRATION_PRESET` (or the first
+    preset) unless its calibration file exists; returns the files per model."""
+    from ..bench.calibrate import calibrate
+
     cal_preset = CALIBRATION_PRESET if CALIBRATION_PRESET in presets else presets[0]
     cals = {}
     for model in DEMO_MODELS:
@@ -158,6 +176,13 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
             _log(f"calibrating fixed scaling of {model} on {cal_preset}")
             calibrate(datasets[cal_preset][0], raw[cal_preset] / "predictions" / model, cal)
         cals[model] = str(cal)
+    return cals
+
+
+def _evaluate_all(presets, out: Path, raw: dict, datasets: dict, cals: dict, n_workers: int,
+                  timings: dict) -> dict[str, dict[str, Path]]:  # fmt: skip
+    """Every built scene through :func:`_evaluate_scene`, one worker each; returns the
+    evaluation folder per model and scene."""
     results: dict[str, dict[str, Path]] = {m: {} for m in DEMO_MODELS}
     jobs = [(str(s), str(raw[p]), str(out), cals) for p in presets for s in datasets[p]]
     t0 = time.perf_counter()
@@ -167,9 +192,13 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
                 results[model][r["scene"]] = Path(d)
             timings.update(r["timings"])
     timings["evaluate (parallel)"] = round(time.perf_counter() - t0, 1)
+    return results
 
-    # 4. leaderboard and report
-    lb = out / "leaderboard"
+
+def _leaderboard(lb: Path, results: dict, quick: bool, seed: int, presets, frames, size) -> None:
+    """An entry per model and scene, then the rendered board."""
+    from ..bench import leaderboard
+
     # The command that reproduces the entries (not this process's argv: paths differ per machine).
     cmd = ["uavid3d", "demo", *(["--quick"] if quick else []), "--seed", str(seed), "--presets", *presets]
     if frames is not None:
@@ -182,97 +211,3 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
                                   title=f"uavid3d demo: {model} on {scene} (synthetic, built)",
                                   board="synthetic", model=model, command=shlex.join(cmd))  # fmt: skip
     leaderboard.render(lb)
-    timings["total"] = round(time.perf_counter() - t_start, 1)
-    report = write_report(out, results, datasets, build_info, timings)
-    _log(f"done in {timings['total']} s: {report}")
-    return report
-
-
-def _img(path: Path, width: int = 480) -> str:
-    data = base64.b64encode(path.read_bytes()).decode()
-    return f'<img src="data:image/png;base64,{data}" width="{width}" alt="{html.escape(path.name)}">'
-
-
-def _qa_table(scene_dirs) -> str:
-    """One row per built scene from its ``qa/report.json``: registration, georeferencing
-    residual and warnings, dense labels and the LiDAR roof check."""
-    head = ["scene", "registered", "SfM->LiDAR median (m)", "dense back-end", "dense frames",
-            "labelled (mean)", "roofs median / mean / p80 (m)", "warnings"]  # fmt: skip
-    rows = []
-    for s in scene_dirs:
-        rep = s / "qa" / "report.json"
-        if not rep.exists():
-            continue
-        q = json.loads(rep.read_text())
-        f, geo, d = q["frames"], q.get("georef") or {}, q.get("dense") or {}
-        res = ((geo.get("residuals") or {}).get("sfm_to_lidar_stable") or {}).get("median_m")
-        roof = (d.get("lidar_roof_check") or {}).get("point_to_surface") or {}
-
-        def num(v, fmt="{:.3f}"):
-            return "-" if v is None else fmt.format(v)
-
-        rows.append([s.name, f"{f['registered']}/{f['total']}", num(res), d.get("backend") or "none",
-                     str(d.get("frames", 0)), num(d.get("mean_labelled"), "{:.1%}"),
-                     " / ".join(num(roof.get(k)) for k in ("median", "mean", "p80")),
-                     "; ".join(geo.get("warnings") or []) or "-"])  # fmt: skip
-    th = "".join(f"<th>{html.escape(h)}</th>" for h in head)
-    trs = "".join("<tr>" + "".join(f"<td>{html.escape(c)}</td>" for c in r) + "</tr>" for r in rows)
-    return f"<table><thead><tr>{th}</tr></thead><tbody>{trs}</tbody></table>"
-
-
-def write_report(out: Path, results, datasets, build_info, timings) -> Path:
-    """A self-contained HTML page (images inlined, no network resources)."""
-    from .store import atomic_write_bytes
-
-    parts = ["<!doctype html><meta charset='utf-8'><title>uavid3d demo report</title>",
-             "<style>body{font-family:sans-serif;max-width:1200px;margin:2em auto}"
-             "table{border-collapse:collapse}td,th{border:1px solid #ccc;padding:2px 6px}"
-             "pre{background:#f6f6f6;padding:8px}</style>",
-             "<h1>uavid3d demo report</h1>",
-             "<p>Synthetic world (exact ground truth), built through the real pipeline, scored "
-             "with protocol 1.0 against the built depth labels.</p>"]  # fmt: skip
-    for model, by_scene in results.items():
-        parts.append(f"<h2>Model {html.escape(model)}</h2>")
-        for scene, d in by_scene.items():
-            parts.append(f"<h3>{html.escape(scene)}</h3>")
-            table = d / "table.md"
-            if table.exists():
-                parts.append(f"<pre>{html.escape(table.read_text())}</pre>")
-            maps = sorted((d / "error_maps").glob("*.png"))[:4]
-            parts.append("".join(_img(m) for m in maps))
-    parts.append("<h2>Built scenes: QA</h2>")
-    scene_dirs = [s for dirs in datasets.values() for s in dirs]
-    parts.append(_qa_table(scene_dirs))
-    for s in scene_dirs:
-        for png in sorted(s.glob("qa/*.png")):
-            parts.append(f"<h3>{html.escape(s.name)}: {html.escape(png.stem)}</h3>{_img(png, 900)}")
-    parts.append(f"<h2>Timings (s)</h2><pre>{html.escape(json.dumps(timings, indent=1))}</pre>")
-    parts.append(f"<h2>Build stages</h2><pre>{html.escape(json.dumps(build_info, indent=1, default=str)[:20000])}</pre>")
-    path = out / "report.html"
-    atomic_write_bytes(path, "\n".join(parts).encode())
-    return path
-
-
-def register(sub) -> None:
-    from .synth.cli import parse_size
-
-    p = sub.add_parser(
-        "demo",
-        help="run the whole job on the synthetic world (synth, build, evaluate, leaderboard)",
-        description="Synthesize the presets, build them through the real pipeline, evaluate all "
-        "scaling methods on the simulated predictions of both model presets, render the "
-        "leaderboard and an HTML report. Resumes where an interrupted run stopped.",
-    )
-    p.add_argument("--out", default="demo-out", help="output folder (default demo-out)")
-    p.add_argument("--quick", action="store_true", help="the tiny preset only (minutes)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the synthetic world")
-    p.add_argument("--frames", type=int, default=None,
-                   help=f"frames per sequence (default {DEMO_FRAMES}; --quick: the preset's)")
-    p.add_argument("--size", type=parse_size, default=None, metavar="HxW",
-                   help=f"frame size (default {DEMO_SIZE[0]}x{DEMO_SIZE[1]}; --quick: the preset's)")
-    p.add_argument("--presets", nargs="+", default=None, help=f"presets (default {' '.join(DEMO_PRESETS)})")
-    p.add_argument("--workers", type=int, default=None,
-                   help="worker processes, one preset or scene each (default: the number of cores)")
-    p.set_defaults(func=lambda a: (run_demo(a.out, quick=a.quick, seed=a.seed, frames=a.frames, size=a.size,
-                                             presets=a.presets, workers=a.workers), 0)[1])  # fmt: skip
-
