@@ -131,6 +131,23 @@ def test_csf_deterministic_and_guarded(urban):
                         params=CSFParams(max_cloth_nodes=100))  # fmt: skip
 
 
+def test_csf_openmp_runtime_is_limited_to_the_requested_threads():
+    """CSF ships its own libgomp: the limit must reach that runtime (OMP_NUM_THREADS is not set
+    by the library), or CSF runs on every core and its labels change between identical runs."""
+    import threadpoolctl
+
+    from uavid3d import ground
+
+    def csf_threads():
+        return {d["num_threads"] for d in threadpoolctl.threadpool_info()
+                if d["user_api"] == "openmp" and "cloth_simulation_filter" in d["filepath"]}
+
+    with ground._omp_limit(1):
+        assert csf_threads() == {1}
+    with ground._omp_limit(2):
+        assert csf_threads() == {2}
+
+
 def test_detrending_lets_csf_work_on_a_hillside():
     # Official CSF on inclined ground loses most of it (see detrend_terrain); the quadratic
     # trend of the lower envelope is removed first by default.

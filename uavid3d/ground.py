@@ -173,10 +173,10 @@ def _omp_limit(n: int):
     """Limit OpenMP threads for the block (threadpoolctl; the controller is built once, since
     scanning the loaded libraries costs more than a small CSF run)."""
     global _CTL
-    try:
-        from threadpoolctl import ThreadpoolController
-    except ImportError:  # pragma: no cover - threadpoolctl comes with scipy
-        return contextlib.nullcontext()
+    # A declared dependency, not optional: without it CSF runs on every core and its labels
+    # (and so every CSF-based score) change from run to run.
+    from threadpoolctl import ThreadpoolController
+
     if _CTL is None:
         import CSF  # noqa: F401  (load its libgomp so the controller sees it)
 
