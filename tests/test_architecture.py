@@ -17,12 +17,13 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1] / "uavid3d"
 GROUPS = {
     **dict.fromkeys(("errors", "versions", "camera", "project", "metrics", "align", "store",
                         "records"), "core"),
-    **{g: g for g in ("geo", "ground", "mvs", "builder", "scaling", "data", "bench", "synth",
-                      "perf", "demo", "cli")},
+    **{g: g for g in ("geo", "ground", "mvs", "builder", "scaling", "data", "models", "bench",
+                      "synth", "perf", "demo", "cli")},
     "__main__": "cli",
 }
 CORE = {"core"}
-TOP = {"core", "geo", "ground", "mvs", "builder", "scaling", "data", "bench", "synth", "perf", "demo"}
+TOP = {"core", "geo", "ground", "mvs", "builder", "scaling", "data", "models", "bench", "synth",
+       "perf", "demo"}
 # What each group may import (its own group is always allowed).
 ALLOWED = {
     "core": CORE,
@@ -32,7 +33,8 @@ ALLOWED = {
     "builder": CORE | {"geo", "mvs"},
     "scaling": CORE | {"geo", "ground"},
     "data": CORE,
-    "bench": CORE | {"geo", "ground", "scaling", "data"},
+    "models": CORE,
+    "bench": CORE | {"geo", "ground", "scaling", "data", "models"},
     "synth": CORE | {"geo"},
     "perf": TOP,
     "demo": TOP,
