@@ -96,7 +96,7 @@ def test_straight_line_needs_the_ground_for_its_roll():
     g_world = np.c_[rng.uniform(-80, 80, (2000, 2)) + [0, 40], rng.normal(0, 0.3, 2000)]
     to_model = lambda p: p @ Minv[:3, :3].T + Minv[:3, 3]  # noqa: E731
     c_model, g_model = to_model(c_world), to_model(g_world)
-    # Pure camera positions are degenerate on a line (DESIGN.md section 7).
+    # Pure camera positions are degenerate on a line: the roll about it is free.
     assert pycolmap.estimate_sim3d(c_model, c_world) is None
     gps = c_world + rng.normal(0, 0.5, c_world.shape)
     M = align_line(c_model, gps, g_model)

@@ -22,7 +22,7 @@ Differences from the pseudo-code, on purpose:
 
 Why it is written here and not taken from open3d/pycolmap: neither has a point projector with a
 window occlusion test; open3d's ``project_to_depth_image`` is a plain z-buffer, which leaks
-through surfaces for sparse points (DESIGN.md section 7).
+through surfaces for sparse points.
 
 Speed: the z-buffer is ``np.minimum.at`` (unbuffered, order independent) and the window minimum
 is one ``cv2.erode`` (a separable min filter) over the whole image, so the cost is linear in the

@@ -17,11 +17,12 @@ import logging
 import sys
 
 from ..errors import InputError, UavidError
+from ..logs import to_stderr
 from ..versions import versions
 
 # Modules that provide commands, in the order `--help` lists them.
 COMMAND_MODULES = [f"uavid3d.cli.{m}" for m in (
-    "demo", "synth", "build", "gdem", "evaluate", "data", "submit", "leaderboard", "perf", "check")]
+    "demo", "synth", "build", "gdem", "evaluate", "predict", "data", "submit", "leaderboard", "perf", "check")]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -52,34 +53,18 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-class _Stderr(logging.StreamHandler):
-    """Writes to whatever ``sys.stderr`` is at the time (tests and tqdm swap it)."""
-
-    stream = property(lambda self: sys.stderr, lambda self, value: None)
-
-
-def configure_logging(verbose: int = 0, quiet: bool = False) -> None:
-    """Library log lines go to stderr as plain text (the message only, as the tools print them).
-    INFO by default, DEBUG with ``-v``, WARNING with ``-q``. Only the ``uavid3d`` logger is
-    touched, so a program that imports uavid3d keeps its own logging set-up."""
-    level = logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO
-    log = logging.getLogger("uavid3d")
-    log.setLevel(level)
-    if not any(getattr(h, "_uavid3d", False) for h in log.handlers):
-        h = _Stderr()
-        h.setFormatter(logging.Formatter("%(message)s"))
-        h._uavid3d = True
-        log.addHandler(h)
-        log.propagate = False
+def log_level(verbose: int = 0, quiet: bool = False) -> int:
+    """INFO by default, DEBUG with ``-v``, WARNING with ``-q``."""
+    return logging.WARNING if quiet else logging.DEBUG if verbose else logging.INFO
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    configure_logging(args.verbose, args.quiet)
     if not getattr(args, "func", None):
         parser.print_help()
         return EXIT_USAGE
+    undo = to_stderr(log_level(args.verbose, args.quiet))
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
@@ -91,6 +76,8 @@ def main(argv: list[str] | None = None) -> int:
     except UavidError as e:  # the work failed (e.g. SfM found no model): one line, exit 1
         print(f"uavid3d {args.command}: failed: {e}", file=sys.stderr)
         return EXIT_FAILED
+    finally:
+        undo()
 
 
 if __name__ == "__main__":

@@ -17,11 +17,13 @@ interrupted demo resumes. The HTML report: :mod:`.report`.
 
 from __future__ import annotations
 
+import logging
 import shlex
 import time
 from pathlib import Path
 
 from ..errors import InputError
+from ..logs import to_stderr
 from .report import write_report
 
 __all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FRAMES", "DEMO_SIZE"]
@@ -106,8 +108,11 @@ def _pool(n: int):
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
-    # spawn: the workers start without the parent's native threads (open3d, COLMAP, OpenBLAS)
-    return ProcessPoolExecutor(max(1, n), mp_context=mp.get_context("spawn"))
+    # spawn: the workers start without the parent's native threads (open3d, COLMAP, OpenBLAS);
+    # they log to stderr at the level the parent shows (a spawned process starts bare).
+    level = logging.getLogger("uavid3d").getEffectiveLevel()
+    return ProcessPoolExecutor(max(1, n), mp_context=mp.get_context("spawn"), initializer=to_stderr,
+                               initargs=(level,))  # fmt: skip
 
 
 def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = None, size=None,

@@ -1,5 +1,5 @@
 """The synthetic world: UAVid-like scenes with exact ground truth, written in the formats real
-data has (DESIGN.md section 8; units, frames and datums in ``docs/conventions.md``).
+data has (units, frames and datums in ``docs/conventions.md``).
 
     from uavid3d.synth import generate, PRESETS, build_world
     generate("flat-urban", "out/", seed=0)          # CLI: uavid3d synth flat-urban --out out/

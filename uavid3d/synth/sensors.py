@@ -1,5 +1,5 @@
 """The synthetic world's references, written in the formats real users have
-(``docs/conventions.md``, DESIGN.md section 8):
+(``docs/conventions.md``):
 
 * :func:`scan_lidar` / :func:`write_lidar_tiles` - an airborne laser scan of the older epoch:
   parallel flight strips, an oscillating-mirror zigzag, range and position noise, last returns
