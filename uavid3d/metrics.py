@@ -1,4 +1,6 @@
-"""The benchmark's metric set (DESIGN.md section 5, ``docs/conventions.md``). numpy only.
+"""The benchmark's metric set (``docs/protocol.md``, ``docs/conventions.md``), and the protocol's
+resize of a prediction to the GT size (:func:`resize_prediction`, the one resize that
+``uavid3d evaluate`` and ``uavid3d predict`` share). numpy, and OpenCV for the resize.
 
 Per frame, on valid GT pixels (finite, > 0) inside ``[min_depth, max_depth]`` and inside the
 optional mask:
@@ -19,7 +21,8 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["METRIC_KEYS", "LOWER_IS_BETTER", "compute_metrics", "aggregate", "valid_mask"]
+__all__ = ["METRIC_KEYS", "LOWER_IS_BETTER", "compute_metrics", "aggregate", "valid_mask",
+           "resize_prediction"]  # fmt: skip
 
 METRIC_KEYS = (
     "abs_rel",
@@ -34,6 +37,18 @@ METRIC_KEYS = (
     "fine_delta3",
 )
 LOWER_IS_BETTER = frozenset({"abs_rel", "sq_rel", "rmse", "log_rmse"})
+
+
+def resize_prediction(pred: np.ndarray, shape) -> np.ndarray:
+    """Bilinear resize to (H, W) (``cv2.INTER_LINEAR``, pixel centres aligned): the protocol's
+    first step, and how ``uavid3d predict`` brings a model's output to the frame size. A no-op
+    at the right size."""
+    import cv2
+
+    H, W = shape
+    if pred.shape == (H, W):
+        return pred
+    return cv2.resize(pred, (W, H), interpolation=cv2.INTER_LINEAR)
 
 
 def valid_mask(gt, *, min_depth: float, max_depth: float, mask=None) -> np.ndarray:
