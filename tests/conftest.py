@@ -6,6 +6,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 from test_build_support import TINY_RECIPE, generate_world, manifest
 
@@ -31,3 +32,32 @@ def tiny_reference(tiny_recipe, tmp_path_factory):
     wd = tmp_path_factory.mktemp("ref")
     run_build(tiny_recipe, wd)
     return wd, manifest(wd)
+
+
+# -- submissions: a small fake GT dataset (one scene, 4 frames of 24x48) and predictions for it --
+@pytest.fixture(scope="module")
+def gt(tmp_path_factory):
+    from submission_support import H, W
+
+    from uavid3d.data.fake import make_fake_dataset
+
+    root = tmp_path_factory.mktemp("gt")
+    # npy depth so that the HDF5 external-storage attack can point straight at a GT array.
+    make_fake_dataset(root, scenes=("alpha",), sequences_per_scene=2, frames_per_sequence=2,
+                      size=(H, W), depth_format="npy", sparse_every=0, seed=0)  # fmt: skip
+    return root
+
+
+@pytest.fixture(scope="module")
+def frames(gt):
+    from uavid3d.store import read_scene
+
+    return [r.frame_id for r in read_scene(gt / "alpha").frames]
+
+
+@pytest.fixture()
+def preds(frames):
+    from submission_support import H, W
+
+    rng = np.random.default_rng(0)
+    return {f: rng.uniform(0.01, 1.0, (H, W)).astype(np.float32) for f in frames}

@@ -192,6 +192,27 @@ def test_add_evaluate_output_then_render(tmp_path):
     assert "| alpha | Depth Anything (simulated) | *reference-lsq* |" in text and "| Frames | Unscaled | Fallback |" in text
 
 
+def test_own_frames_share_and_metrics_on_the_board(tmp_path):
+    """The frames a method scaled itself: from evaluate's n_own and own metrics into the entry,
+    the Markdown and the HTML; entries made before n_own have it as frames - unscaled - fallback."""
+    pytest.importorskip("uavid3d.bench.evaluate")
+    out = _fake_eval(tmp_path)
+    summary = json.loads((out / "summary.json").read_text())
+    e = json.loads(add_entry(out, tmp_path / "lb", model="m", board="synthetic").read_text())
+    r = next(x for x in e["results"] if (x["scene"], x["scaling"]) == ("alpha", "reference-lsq"))
+    own = summary["alpha"]["reference-lsq"]["own"]
+    assert r["n_own"] == 2 and r["own_metrics"]["abs_rel"] == own["abs_rel"]
+    md, page = render(tmp_path / "lb")
+    assert "| Frames | Unscaled | Fallback | Own | Own AbsRel↓ |" in md.read_text()
+    assert f"| 2 | 0 |  | 100% | {own['abs_rel']:.3f} |" in md.read_text()
+    assert f'<td class="num" data-v="100">100%</td><td class="num" data-v="{own["abs_rel"]:.3f}">' in page.read_text()
+    from uavid3d.bench.leaderboard_render import own_frames
+
+    assert own_frames({"n_frames": 10, "n_failed": 1, "n_fallback": 3}) == 6
+    bad = {**e, "results": [{**r, "own_metrics": {"abs_rel": float("nan")}}]}
+    assert any("metric abs_rel must be a finite number" in p for p in check_entry(bad))
+
+
 def test_cli_add_and_render(tmp_path, capsys):
     pytest.importorskip("uavid3d.bench.evaluate", reason="uavid3d.bench.evaluate (issue 4) not in this tree")
     out = _fake_eval(tmp_path)

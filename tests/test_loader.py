@@ -272,3 +272,65 @@ def test_loader_benchmark_layouts_agree_at_default_size():
     res = bench_loader(repeat=3, frames=4)
     assert res["identical_output"] is True and res["image"] == "512x1024"
     assert res["files_frames_per_s"] > 0 and res["packed_frames_per_s"] > 0 and res["ratio"] > 0, res
+
+
+# -- per-frame checksums of packed shards ----------------------------------------------------------
+def _flip_depth_byte(shard, row: int, at: int = 100) -> None:
+    """Flip one byte inside the stored depth chunk of frame ``row`` (found through the chunk
+    index, so it is data, not metadata)."""
+    import h5py
+
+    with h5py.File(shard, "r") as f:
+        off = f["depth"].id.get_chunk_info_by_coord((row, 0, 0)).byte_offset
+    with open(shard, "r+b") as fh:
+        fh.seek(off + at)
+        b = fh.read(1)
+        fh.seek(off + at)
+        fh.write(bytes([b[0] ^ 0xFF]))
+
+
+@pytest.mark.parametrize("compression", ["none", "gzip"])
+def test_flipped_byte_in_shard_reported_by_loader_and_pack_verify(tmp_path, compression, capsys):
+    import argparse
+
+    from uavid3d.cli.data import register
+
+    make_fake_dataset(tmp_path, scenes=("alpha",), sequences_per_scene=1, frames_per_sequence=3,
+                      size=(48, 96), seed=2)  # fmt: skip
+    shard = pack_dataset(tmp_path, compression=compression)[0]
+    clean = [s["depth"] for s in UAVid3D(tmp_path, split="all", kind="all", layout="files")]
+
+    def cli(*argv):
+        p = argparse.ArgumentParser()
+        register(p.add_subparsers())
+        a = p.parse_args(["pack", *argv])
+        return a.func(a)
+
+    assert cli("--verify", str(tmp_path)) == 0 and "ok: 1 shard(s), 0 problem(s)" in capsys.readouterr().out
+    fid = UAVid3D(tmp_path, split="all", kind="all").frames[1][1]
+    _flip_depth_byte(shard, 1)
+    assert cli("--verify", str(tmp_path)) == 1
+    out = capsys.readouterr().out
+    assert f"FAIL {shard}: frame {fid}: depth" in out and "1 problem(s)" in out
+    ds = UAVid3D(tmp_path, split="all", kind="all", layout="packed", checksum=True)
+    assert np.array_equal(ds[0]["depth"], clean[0])  # the other frames still read
+    with pytest.raises(StoreError, match=f"{shard}: frame {fid}: depth"):
+        ds[1]
+    if compression == "none":  # without the check the flipped byte loads as a wrong depth
+        silent = UAVid3D(tmp_path, split="all", kind="all", layout="packed")[1]["depth"]
+        assert not np.array_equal(silent, clean[1])
+
+
+def test_format1_shard_is_refused_and_repacked(tmp_path):
+    import h5py
+
+    make_fake_dataset(tmp_path, scenes=("alpha",), sequences_per_scene=1, frames_per_sequence=2,
+                      size=(24, 48), seed=3)  # fmt: skip
+    shard = pack_dataset(tmp_path)[0]
+    with h5py.File(shard, "a") as f:
+        f.attrs["format"] = "uavid3d-packed/1"
+        del f["rgb_sha256"]
+    with pytest.raises(StoreError, match="format 'uavid3d-packed/2'.*--overwrite"):
+        UAVid3D(tmp_path, split="all", kind="all", layout="packed")
+    pack_dataset(tmp_path)  # not current: repacked without --overwrite
+    assert len(UAVid3D(tmp_path, split="all", kind="all", layout="packed", checksum=True)) == 2

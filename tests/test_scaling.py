@@ -194,3 +194,18 @@ def test_nonpositive_disparity_policy():
     rel[:5] = -1e3  # aligned disparity < 0
     r = get_method("fixed", calibration=CAL).recover(rel, Frame(CAM, Tw, depth_range=RANGE))
     assert np.all(r.depth[:5] == RANGE[1]) and np.all(np.isfinite(r.depth))
+
+
+def test_none_keeps_metric_predictions_and_refuses_relative_ones():
+    from uavid3d.scaling import method_info
+
+    assert method_info("none") == method_info("none").__class__("none", False, False, False, None)
+    cam = Camera.from_fov(60.0, 64, 32)
+    pred = np.linspace(10, 200, 64 * 32, dtype=np.float32).reshape(32, 64)
+    pred[0, :3] = [0.0, np.nan, -5.0]
+    fr = Frame(cam, np.eye(4), depth_range=(30.0, 150.0), kind="metric-depth")
+    res = get_method("none").recover(pred, fr)
+    assert res.ok and res.fallback is None and (res.scale, res.shift) == (1.0, 0.0)
+    assert np.array_equal(res.depth[1:], pred[1:]) and list(res.depth[0, :3]) == [150.0] * 3
+    with pytest.raises(InputError, match="metric-depth predictions only"):
+        get_method("none").recover(pred, Frame(cam, np.eye(4), kind="relative-disparity"))

@@ -14,14 +14,15 @@ import zipfile
 import zlib
 from pathlib import Path
 
-import h5py
 import numpy as np
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from submission_support import META, H, W
+from submission_support import check_refused as _check
+from submission_support import npy_bytes as _npy
 
-from uavid3d import PROTOCOL_VERSION
 from uavid3d.bench.submission import (
     Limits,
     SubmissionError,
@@ -33,46 +34,6 @@ from uavid3d.bench.submission_io import _Capped, _png_check, _read_npy
 from uavid3d.cli.submit import register
 from uavid3d.data.fake import make_fake_dataset
 from uavid3d.errors import InputError
-from uavid3d.store import read_scene
-
-H, W = 24, 48
-META = {"method": "test-method", "model": "Depth Anything", "prediction_kind": "relative-disparity",
-        "scaling": ["reference-lsq", "camera-height"], "protocol_version": PROTOCOL_VERSION}  # fmt: skip
-
-
-@pytest.fixture(scope="module")
-def gt(tmp_path_factory):
-    root = tmp_path_factory.mktemp("gt")
-    # npy depth so that the HDF5 external-storage attack can point straight at a GT array.
-    make_fake_dataset(root, scenes=("alpha",), sequences_per_scene=2, frames_per_sequence=2,
-                      size=(H, W), depth_format="npy", sparse_every=0, seed=0)  # fmt: skip
-    return root
-
-
-@pytest.fixture(scope="module")
-def frames(gt):
-    return [r.frame_id for r in read_scene(gt / "alpha").frames]
-
-
-@pytest.fixture()
-def preds(frames):
-    rng = np.random.default_rng(0)
-    return {f: rng.uniform(0.01, 1.0, (H, W)).astype(np.float32) for f in frames}
-
-
-def _npy(a, **kw) -> bytes:
-    b = io.BytesIO()
-    np.save(b, a, **kw)
-    return b.getvalue()
-
-
-def _check(report, *needles):
-    """Refused, and each needle appears in the one report."""
-    assert not report.ok
-    text = report.text()
-    assert "nothing is scored" in text
-    for n in needles:
-        assert n in text, f"{n!r} not in:\n{text}"
 
 
 def _sunk(sub, gt):
@@ -239,58 +200,6 @@ def test_zip_bombs_refused(gt, preds, tmp_path, frames):
     assert any(("CRC" in p or "shape" in p or "truncated" in p) for p in rep.problems), rep.text()
 
 
-def test_hdf5_external_storage_pointing_at_gt_refused(gt, preds, tmp_path, frames):
-    gt_file = gt / "alpha" / "depth" / f"{frames[0]}.npy"
-    with open(gt_file, "rb") as f:
-        np.lib.format.read_magic(f)
-        np.lib.format.read_array_header_1_0(f)
-        offset = f.tell()
-    sub = tmp_path / "ext.h5"
-    write_submission(sub, {f: preds[f] for f in frames[1:]}, META)
-    with h5py.File(sub, "a") as f:
-        f.create_dataset(frames[0], (H, W), "<f4", external=[(str(gt_file), offset, H * W * 4)])
-        # The attack is real: reading this dataset yields the ground truth itself.
-        assert np.array_equal(f[frames[0]][()], np.load(gt_file))
-    rep = validate(sub, gt)
-    _check(rep, f"/{frames[0]}: external storage (data kept in another file) refused",
-           f"1 of 4 frames have no prediction: alpha/{frames[0]}")
-
-
-def test_hdf5_links_virtual_groups_and_types_refused(gt, preds, tmp_path, frames):
-    sub = tmp_path / "links.h5"
-    write_submission(sub, {f: preds[f] for f in frames[3:]}, META)
-    other = tmp_path / "other.h5"
-    with h5py.File(other, "w") as o:
-        o["x"] = preds[frames[0]]
-    with h5py.File(sub, "a") as f:
-        f[frames[0]] = h5py.ExternalLink(str(other), "/x")
-        f[frames[1]] = h5py.SoftLink(f"/{frames[3]}")
-        layout = h5py.VirtualLayout((H, W), "<f4")
-        layout[:] = h5py.VirtualSource(str(other), "x", shape=(H, W))
-        f.create_virtual_dataset(frames[2], layout)
-        f.create_group("predictions")
-        f.create_dataset("notes", data=np.array([b"x"], dtype=h5py.string_dtype()))
-    rep = validate(sub, gt)
-    _check(rep, f"/{frames[0]}: external link", f"/{frames[1]}: soft link",
-           f"/{frames[2]}: virtual dataset", "/predictions: groups", "/notes")
-
-
-def test_hdf5_wrong_types_and_bad_yaml_storage(gt, preds, tmp_path, frames):
-    sub = tmp_path / "types.h5"
-    with h5py.File(sub, "w") as f:
-        f["submission.yaml"] = np.array(yaml.safe_dump(META).encode(), dtype=h5py.string_dtype())
-        f[frames[0]] = preds[frames[0]].astype(np.float64)
-        f[frames[1]] = preds[frames[1]][:10]
-        f.create_dataset(frames[2], data=preds[frames[2]], compression="gzip")  # allowed filter
-        f[frames[3]] = preds[frames[3]]
-    rep = validate(sub, gt)
-    _check(rep, "/submission.yaml: must be a 1-D uint8 dataset", f"/{frames[0]}: HDF5 type class",
-           f"/{frames[1]}: shape (10, {W}) refused")
-    assert rep.valid == 2
-    (tmp_path / "fake.h5").write_bytes(b"not hdf5 at all")
-    _check(validate(tmp_path / "fake.h5", gt), "not an HDF5 file")
-
-
 def test_nan_inf_negative_frames_reported(gt, preds, tmp_path, frames):
     p = dict(preds)
     p[frames[0]] = p[frames[0]].copy()
@@ -370,13 +279,21 @@ def test_yaml_problems_all_named(gt, preds, tmp_path):
     )
     rep = validate(sub, gt)
     _check(rep, "missing keys ['model']", "unknown keys ['extra']", "method must be a non-empty string",
-           "prediction_kind 'depthish'", "unknown scaling methods ['magic']", "protocol_version '0.1'")
+           "prediction_kind 'depthish'", "scaling methods ['magic'] are not in the benchmark protocol",
+           "protocol_version '0.1'")
     (sub / "submission.yaml").write_text("a: &x [1,2]\nb: [*x, *x, *x]\n")
     _check(validate(sub, gt), "YAML aliases refused")
     (sub / "submission.yaml").write_text("!!python/object/apply:os.system ['true']\n")
     _check(validate(sub, gt), "not valid YAML")
-    (sub / "submission.yaml").write_text(yaml.safe_dump({**META, "scaling": ["tandepth:csf.size=full", "nope:x=1"]}))
-    _check(validate(sub, gt), "unknown scaling methods ['nope']")
+    # The submitter names methods; parameters (and calibration paths) are the benchmark's.
+    spec = ["tandepth:calibration=/etc/passwd,csf.size=full", "nope:x=1", "tandepth"]
+    (sub / "submission.yaml").write_text(yaml.safe_dump({**META, "scaling": spec}))
+    rep = validate(sub, gt)
+    _check(rep, f"scaling methods {spec[:2]} are not in the benchmark protocol",
+           "allowed: camera-height, fixed, none, reference-lsq")
+    assert "exists" not in rep.text() and "not found" not in rep.text()  # no server paths probed
+    (sub / "submission.yaml").write_text(yaml.safe_dump({**META, "scaling": ["none"]}))
+    _check(validate(sub, gt), "scaling 'none' keeps the scale of metric-depth predictions")
     (sub / "submission.yaml").unlink()
     _check(validate(sub, gt), "submission.yaml: missing")
 
@@ -432,7 +349,8 @@ def test_bad_submission_is_not_scored_at_all(gt, preds, tmp_path, frames):
     with pytest.raises(SubmissionError) as ei:
         evaluate_submission(sub, gt, out)
     assert "NaN" in str(ei.value) and not ei.value.report.ok
-    assert not (out / "predictions").exists() and list(out.iterdir()) == []
+    # Nothing is written: no out folder, and no staging folder left beside it.
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["s"]
 
 
 def _untimed(summary) -> str:

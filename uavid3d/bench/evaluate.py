@@ -1,6 +1,6 @@
 """``uavid3d evaluate``: score scale-recovery methods on a dataset in the canonical layout.
 
-Protocol (DESIGN.md section 5, stored in ``protocol.json`` beside every result):
+Protocol (docs/protocol.md, stored in ``protocol.json`` beside every result):
 
 * the prediction is resized to the GT size with bilinear interpolation before scaling;
 * the method scales it (``uavid3d.scaling``); an aligned disparity <= 0 becomes 1/max_depth;
@@ -8,7 +8,9 @@ Protocol (DESIGN.md section 5, stored in ``protocol.json`` beside every result):
 * metrics (``uavid3d.metrics.compute_metrics``) per frame on valid GT inside the depth range,
   then the mean over the frames of a scene;
 * a frame a method cannot scale is counted (``n_failed``) and left out of that method's means;
-  a frame scaled by a fallback is counted (``n_fallback``) with the fallback's name.
+  a frame scaled by a fallback is counted (``n_fallback``) with the fallback's name; the frames
+  the method scaled itself are ``n_own`` (share ``own_share``), and ``own`` holds the metrics
+  over those frames alone (the default metrics are over every scaled frame, as deployed).
 
 Outputs in ``--out``: ``per_frame.csv``, ``summary.json`` (scene -> method -> metric -> value,
 with ``n_frames``, ``n_scaled``, ``n_fallback``, ``n_failed``), ``protocol.json`` (protocol,
@@ -36,9 +38,10 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
+from ..metrics import resize_prediction
 
-__all__ = ["protocol", "Predictions", "iter_frames", "evaluate", "format_table", "open_scenes",
-           "TABLE_LABELS"]  # fmt: skip
+__all__ = ["protocol", "Predictions", "iter_frames", "evaluate", "format_table", "tables_text",
+           "open_scenes", "TABLE_LABELS"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +67,8 @@ def protocol() -> dict:
         "fine_thresholds": "fine_deltaT: max(D/D*, D*/D) < 1.025^T",
         "unscaled_frames": "a frame a method cannot scale is counted in n_failed and left out of "
         "that method's means; frames scaled by a fallback are counted in n_fallback",
+        "own_frames": "n_own / own_share: frames the method scaled itself (no fallback); "
+        "metrics over all scaled frames (as deployed), and over the own frames under 'own'",
     }
 
 
@@ -97,22 +102,37 @@ class Predictions:
         return None
 
     def load(self, path: Path) -> np.ndarray:
+        _check_npy_header(path)
         try:
             a = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as e:
-            raise InputError(f"{path}: unreadable prediction ({e})") from None
+        except (OSError, ValueError, MemoryError) as e:
+            raise InputError(f"{path}: unreadable prediction ({type(e).__name__}: {e})") from None
         a = np.squeeze(a)
         if a.ndim != 2:
             raise InputError(f"{path}: prediction must be (H, W), got {a.shape}")
         return a.astype(np.float32, copy=False)
 
 
-def resize_prediction(pred: np.ndarray, shape) -> np.ndarray:
-    """Bilinear resize to (H, W) (the protocol's first step); no-op at the right size."""
-    H, W = shape
-    if pred.shape == (H, W):
-        return pred
-    return cv2.resize(pred, (W, H), interpolation=cv2.INTER_LINEAR)
+def _check_npy_header(path: Path) -> None:
+    """Before any allocation: a real ``.npy`` whose header's shape fits in the file (a forged
+    header would ask for tens of GiB) and whose dtype is real numbers (complex values would
+    lose their imaginary part in the float32 cast)."""
+    try:
+        with open(path, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read(f)
+            offset = f.tell()
+        size = Path(path).stat().st_size
+    except (OSError, ValueError) as e:
+        raise InputError(f"{path}: unreadable prediction ({type(e).__name__}: {e})") from None
+    if dtype.kind not in "fiub":
+        raise InputError(f"{path}: prediction dtype is {dtype}; must be real numbers (float32)"
+                         + (", not complex" if dtype.kind == "c" else ""))  # fmt: skip
+    need = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+    if need > size - offset:
+        raise InputError(f"{path}: the .npy header claims shape {shape} ({need / 2**30:.1f} GiB of "
+                         f"{dtype}) but the file holds {size - offset} bytes of data (truncated or forged)")  # fmt: skip
 
 
 @dataclass
@@ -150,11 +170,14 @@ def iter_frames(data, pred: Predictions, *, scenes=None, max_frames=None,
 # -- evaluation --------------------------------------------------------------------------------
 def _build_methods(specs, calibration) -> list[tuple[str, object]]:
     """``[(label, method)]``; the calibration goes to every method that needs one and was not
-    given its own."""
+    given its own. A ``(label, method)`` pair is taken as it is."""
     from ..scaling import get_method, method_info, parse_method_spec
 
     out = []
     for spec in specs:
+        if isinstance(spec, tuple):  # (label, Method): built by the caller (submissions)
+            out.append(spec)
+            continue
         name, params = parse_method_spec(spec)
         if calibration and "calibration" not in params and method_info(name).needs_calibration:
             params["calibration"] = calibration
@@ -259,13 +282,16 @@ def _summarise(per: dict, labels: list[str]) -> dict:
             rs = by.get(label, [])
             good = [r for r in rs if r["ok"]]
             entry = aggregate(good) if good else {k: float("nan") for k in METRIC_KEYS}
+            own = [r for r in good if not r["fallback"]]
             fbs: dict = {}
             for r in rs:
                 if r["fallback"]:
                     fbs[r["fallback"]] = fbs.get(r["fallback"], 0) + 1
             entry.update({"n_frames": len(rs), "n_scaled": len(good),
                           "n_fallback": sum(fbs.values()), "n_failed": len(rs) - len(good),
-                          "fallbacks": fbs,
+                          "fallbacks": fbs, "n_own": len(own),
+                          "own_share": len(own) / len(rs) if rs else float("nan"),
+                          "own": aggregate(own) if own else {k: float("nan") for k in METRIC_KEYS},
                           "mean_anchors": float(np.mean([r["n_anchors"] for r in good])) if good else 0.0,
                           "mean_ms": float(np.mean([r["ms"] for r in rs])) if rs else 0.0})  # fmt: skip
             summary[sid][label] = entry
@@ -346,7 +372,7 @@ def evaluate(data, pred, methods: list[str], out, *, calibration=None, scenes=No
     atomic_write_json(run.out / "protocol.json", _record(
         run, summary, built, cal, data=data, pred=pred, kind=preds.kind, max_frames=max_frames,
         agl_source=agl_source, command=command))  # fmt: skip
-    table = format_table(summary, labels, depth_ranges={
+    table = tables_text(summary, labels, depth_ranges={
         s.scene_id: s.meta.depth_range for s in open_scenes(data)})  # fmt: skip
     atomic_write_bytes(run.out / "table.md", table.encode())
     return summary
@@ -380,11 +406,11 @@ def _jsonable(o):
 def format_table(summary: dict, labels: list[str], *, depth_ranges: dict | None = None) -> str:
     """Markdown table in the layout of the paper's Table I: one block per scene, one row per
     method; the best online value of each column in bold, offline (reference) rows in italics;
-    the frames scaled / fallbacks per row."""
+    the frames scaled / fallbacks / scaled by the method itself ("own") per row."""
     from ..metrics import LOWER_IS_BETTER, METRIC_KEYS
     from ..scaling import is_offline
 
-    head = ["Scene", "Scaling", *(TABLE_LABELS[k] for k in METRIC_KEYS), "scaled", "fallback"]
+    head = ["Scene", "Scaling", *(TABLE_LABELS[k] for k in METRIC_KEYS), "scaled", "fallback", "own"]
     lines = ["| " + " | ".join(head) + " |", "|" + "|".join(["---"] * len(head)) + "|"]
     for sid, by in summary.items():
         online = [lab for lab in labels if not is_offline(lab)]
@@ -417,7 +443,20 @@ def format_table(summary: dict, labels: list[str], *, depth_ranges: dict | None 
             lab_cell = f"*{lab}*" if offline else lab
             lines.append("| " + " | ".join([scene_cell, lab_cell, *cells,
                                             f"{e['n_scaled']}/{e['n_frames']}",
-                                            str(e["n_fallback"])]) + " |")  # fmt: skip
+                                            str(e["n_fallback"]),
+                                            f"{e.get('n_own', '-')}/{e['n_frames']}"]) + " |")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 
+def tables_text(summary: dict, labels: list[str], *, depth_ranges: dict | None = None) -> str:
+    """``table.md``: :func:`format_table` over every scaled frame (as deployed), the same over
+    each method's own frames (those it scaled without a fallback), and the protocol version."""
+    from .. import PROTOCOL_VERSION
+
+    own = {sid: {lab: {**e["own"], "n_scaled": e["n_own"], "n_frames": e["n_frames"],
+                       "n_fallback": 0, "n_own": e["n_own"]} for lab, e in by.items()}
+           for sid, by in summary.items()}  # fmt: skip
+    return (format_table(summary, labels, depth_ranges=depth_ranges)
+            + "\nOver each method's own frames (no fallback):\n\n"
+            + format_table(own, labels, depth_ranges=depth_ranges)
+            + f"\nProtocol {PROTOCOL_VERSION} (docs/protocol.md)\n")  # fmt: skip

@@ -8,7 +8,11 @@ An entry (``schema: 1``) records where its numbers come from::
     source                     "uavid3d" (computed here) or "paper" (transcribed)
     protocol_version, command, date, model, uavid3d_version
     results: [ {scene, model?, scaling, variant?, label?, metrics: {abs_rel, ...},
-                n_frames?, n_unscaled?, fallback?}, ... ]
+                n_frames?, n_scaled?, n_failed?, n_fallback?, fallbacks?, n_own?,
+                own_metrics?}, ... ]
+
+``metrics`` are over every frame a method scaled (with its fallbacks, as deployed); ``n_own``
+counts the frames it scaled itself and ``own_metrics`` are over those alone (docs/protocol.md).
 
 Entries with ``source: paper`` carry ``reported_in_paper: true`` and the note
 ``"reported in the paper, real data, not reproduced here"``, which every rendering repeats.
@@ -76,7 +80,11 @@ def check_entry(e) -> list[str]:
         if not isinstance(m, dict):  # may be empty: a method that scaled no frame
             p.append(f"{name}: results[{i}] needs a metrics object")
             continue
-        for k, v in m.items():
+        own = r.get("own_metrics", {})
+        if not isinstance(own, dict):
+            p.append(f"{name}: results[{i}]: own_metrics must be an object")
+            own = {}
+        for k, v in [*m.items(), *own.items()]:
             if k not in METRIC_KEYS:
                 p.append(f"{name}: results[{i}]: unknown metric {k!r}")
             elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
@@ -139,7 +147,7 @@ def _row(r: dict, **given) -> dict:
     for k in ("model", "variant", "label", "fallback"):
         if isinstance(r.get(k), str):
             out[k] = r[k]
-    for k in ("n_frames", "n_scaled", "n_failed", "n_fallback"):
+    for k in ("n_frames", "n_scaled", "n_failed", "n_fallback", "n_own"):
         v = r.get(k, (r.get("metrics") or {}).get(k) if isinstance(r.get("metrics"), dict) else None)
         if isinstance(v, int) and not isinstance(v, bool):
             out[k] = v
@@ -147,6 +155,8 @@ def _row(r: dict, **given) -> dict:
     if isinstance(fb, dict) and all(isinstance(k, str) and isinstance(v, int) for k, v in fb.items()):
         out["fallbacks"] = dict(fb)
     out["metrics"] = _metrics_of(r)
+    if isinstance(r.get("own"), dict) and _metrics_of(r["own"]):
+        out["own_metrics"] = _metrics_of(r["own"])
     return out
 
 

@@ -95,13 +95,28 @@ def _has_counts(rows) -> bool:
     return any("n_frames" in r for r in rows)
 
 
+def own_frames(r) -> int | None:
+    """Frames the method scaled itself: ``n_own``, or for entries made before it was recorded,
+    frames - unscaled - fallback (the same count)."""
+    if isinstance(r.get("n_own"), int):
+        return r["n_own"]
+    if all(isinstance(r.get(k), int) for k in ("n_frames", "n_failed", "n_fallback")):
+        return r["n_frames"] - r["n_failed"] - r["n_fallback"]
+    return None
+
+
 def _count_cells(r) -> list[str]:
-    """Frames, frames the method could not scale, and fallbacks used (protocol: never hidden)."""
+    """Frames, frames the method could not scale, fallbacks used (protocol: never hidden), the
+    share of frames it scaled itself and its AbsRel over those."""
     fb = ", ".join(f"{k} ×{v}" for k, v in sorted((r.get("fallbacks") or {}).items()))
-    return [str(r.get("n_frames", "")), str(r.get("n_failed", "")), fb]
+    own, n = own_frames(r), r.get("n_frames")
+    share = f"{100 * own / n:.0f}%" if own is not None and n else ""
+    own_abs = (r.get("own_metrics") or {}).get("abs_rel")
+    return [str(r.get("n_frames", "")), str(r.get("n_failed", "")), fb, share,
+            "" if own_abs is None else _fmt(own_abs)]  # fmt: skip
 
 
-_COUNT_HEAD = ["Frames", "Unscaled", "Fallback"]
+_COUNT_HEAD = ["Frames", "Unscaled", "Fallback", "Own", "Own AbsRel↓"]
 
 
 def _md_escape(s: str) -> str:
@@ -128,8 +143,10 @@ def render_markdown(entries) -> str:
         "by hand (`uavid3d leaderboard add RESULTS`, then render). Open `index.html` for sortable "
         "tables and per-scene plots.",
         "",
-        f"Protocol {PROTOCOL_VERSION} (DESIGN.md section 5): metrics per frame on valid GT pixels "
-        "inside the scene's depth range, mean over the frames of a scene. ↓ lower is better, ↑ "
+        f"Protocol {PROTOCOL_VERSION} (docs/protocol.md, leaderboard/protocol.yaml): metrics per "
+        "frame on valid GT pixels inside the scene's depth range, mean over the frames of a scene "
+        "a method scaled, its fallbacks included (as deployed); Own: the share of frames it scaled "
+        "itself, Own AbsRel: over those alone. ↓ lower is better, ↑ "
         "higher is better; δT = share of pixels with max(D/D*, D*/D) < 1.25^T, δ̄T the same with "
         "1.025^T. Best online value per scene in **bold**; *italic* rows use the ground truth "
         "(Reference scaling: an offline upper bound, never ranked).",
@@ -161,7 +178,7 @@ def render_markdown(entries) -> str:
         head += [METRIC_LABELS[k] + ("↓" if k in LOWER_IS_BETTER else "↑") for k in cols]
         head += _COUNT_HEAD if counts else []
         out += ["| " + " | ".join(head) + " |",
-                "|" + "---|" * (3 + variant) + "---:|" * len(cols) + ("---:|---:|---|" if counts else "")]  # fmt: skip
+                "|" + "---|" * (3 + variant) + "---:|" * len(cols) + ("---:|---:|---|---:|---:|" if counts else "")]  # fmt: skip
         for i, r in enumerate(rows):
             it = "*" if r["offline"] else ""
             cells = [r["scene"], r["model"], it + r["scaling"] + it]
@@ -263,8 +280,10 @@ def render_html(entries) -> str:
     e_ = html.escape
     body = [
         "<h1>uavid3d leaderboard</h1>",
-        f'<p class="meta">Protocol {e_(PROTOCOL_VERSION)}: metrics per frame on valid GT pixels in '
-        "the scene's depth range, mean over frames. Click a column header to sort. Bold: best "
+        f'<p class="meta">Protocol {e_(PROTOCOL_VERSION)} (docs/protocol.md): metrics per frame on '
+        "valid GT pixels in the scene's depth range, mean over the frames a method scaled, "
+        "fallbacks included; Own: share of frames it scaled itself, Own AbsRel over those. Click a "
+        "column header to sort. Bold: best "
         "online value per scene; italic rows use the ground truth (Reference scaling, offline, "
         "never ranked).</p>",
     ]
@@ -296,7 +315,7 @@ def render_html(entries) -> str:
                        f'{METRIC_LABELS[k]}{"↓" if k in LOWER_IS_BETTER else "↑"}</th>' for k in cols)  # fmt: skip
         counts = _has_counts(rows)
         if counts:
-            ths += "".join(f'<th data-key="{h.lower()}">{h}</th>' for h in _COUNT_HEAD)
+            ths += "".join(f'<th data-key="{_slug(h.lower().rstrip("↓"))}">{h}</th>' for h in _COUNT_HEAD)
         body.append(f'<table class="lb" id="{e_(tid)}"><thead><tr>{ths}</tr></thead><tbody>')
         for i, r in enumerate(rows):
             tds = [r["scene"], r["model"], r["scaling"]] + ([r.get("variant", "")] if variant else [])
@@ -307,9 +326,11 @@ def render_html(entries) -> str:
                 cells += (f'<td class="{cls}" data-v="{"" if v is None else repr(float(v))}">'
                           f'{"–" if v is None else _fmt(v)}</td>')  # fmt: skip
             if counts:
-                n, failed, fb = _count_cells(r)
+                n, failed, fb, share, own_abs = _count_cells(r)
                 cells += (f'<td class="num" data-v="{e_(n)}">{e_(n)}</td><td class="num" data-v="{e_(failed)}">'
-                          f'{e_(failed)}</td><td data-v="{e_(fb)}">{e_(fb)}</td>')  # fmt: skip
+                          f'{e_(failed)}</td><td data-v="{e_(fb)}">{e_(fb)}</td>'
+                          f'<td class="num" data-v="{e_(share.rstrip("%"))}">{e_(share)}</td>'
+                          f'<td class="num" data-v="{e_(own_abs)}">{e_(own_abs)}</td>')  # fmt: skip
             body.append(f'<tr class="{"offline" if r["offline"] else ""}" data-entry="{e_(r["entry"])}">{cells}</tr>')
         body.append("</tbody></table>")
         plots = []

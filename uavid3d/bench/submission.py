@@ -48,7 +48,7 @@ This module puts the checks together; the readers of containers and files are in
 
 from __future__ import annotations
 
-import os
+import json
 import zipfile
 import zlib
 from collections.abc import Callable
@@ -72,6 +72,7 @@ from .submission_io import (
     _read_png,
     _TooBig,
     _Zip,
+    h5_chunk_problem,
 )
 
 DEFAULT_LIMITS = Limits()  # frozen: one shared default
@@ -130,29 +131,61 @@ class ValidationReport:
 # -- expected frames ---------------------------------------------------------------------------
 @dataclass
 class _Expected:
-    """The evaluated set: ``shapes[(scene, frame_id)] = (H, W)``; ``scenes_of[frame_id]``."""
+    """The evaluated set: ``shapes[(scene, frame_id)] = (H, W)``; ``scenes_of[frame_id]``;
+    ``split_of[(scene, frame_id)]``: the protocol split of the frame (``val``, ``test``) or
+    the split asked for."""
 
     shapes: dict[tuple[str, str], tuple[int, int]]
     scenes_of: dict[str, list[str]]
+    split_of: dict[tuple[str, str], str] = field(default_factory=dict)
+    protocol: object = None  # the BenchProtocol the submission's yaml is checked against
 
     @property
     def scenes(self) -> set[str]:
         return {s for s, _ in self.shapes}
 
 
-def expected_frames(data_root, *, split: str = "all", kind: str = "all", splits=None) -> _Expected:
-    """The frames a submission for ``data_root`` must cover (those ``uavid3d evaluate`` scores
-    for ``split="all", kind="all"``)."""
-    from ..data.dataset import UAVid3D
+def protocol_splits(data_root, split: str = "auto", splits=None, protocol=None) -> list[str]:
+    """The splits a submission covers: ``auto`` is the protocol's calibration and scoring
+    splits (``val``, ``test``) where the dataset has both frame lists, else ``all``."""
+    if split != "auto":
+        return [split]
+    from ..data.splits import resolve_split_file
 
-    ds = UAVid3D(data_root, split=split, kind=kind, modalities=(), splits=splits)
-    shapes, scenes_of = {}, {}
-    for scene, fid in ds.frames:
-        shapes[(scene, fid)] = tuple(ds.scene_meta(scene).image_size)
-        scenes_of.setdefault(fid, []).append(scene)
+    if protocol is None:
+        from .protocol import load_protocol
+
+        protocol = load_protocol()
+    want = [protocol.calibration_split, protocol.score_split]
+    try:
+        index = json.loads((Path(data_root) / "dataset.json").read_text())
+        for sp in want:
+            resolve_split_file(data_root, index, sp, splits)
+    except (InputError, OSError, ValueError):
+        return ["all"]  # no frame lists (or no dataset: UAVid3D then says so)
+    return want
+
+
+def expected_frames(data_root, *, split: str = "auto", kind: str = "all", splits=None,
+                    protocol=None) -> _Expected:  # fmt: skip
+    """The frames a submission for ``data_root`` must cover: those of
+    :func:`protocol_splits` (``split="all"``: every frame, what ``uavid3d evaluate`` scores)."""
+    from ..data.dataset import UAVid3D
+    from .protocol import load_protocol
+
+    protocol = protocol or load_protocol()
+    shapes, scenes_of, split_of = {}, {}, {}
+    for sp in protocol_splits(data_root, split, splits, protocol):
+        ds = UAVid3D(data_root, split=sp, kind=kind, modalities=(), splits=splits)
+        for scene, fid in ds.frames:
+            if (scene, fid) in shapes:
+                raise InputError(f"{data_root}: frame {scene}/{fid} is in two splits of the protocol")
+            shapes[(scene, fid)] = tuple(ds.scene_meta(scene).image_size)
+            scenes_of.setdefault(fid, []).append(scene)
+            split_of[(scene, fid)] = sp
     if not shapes:
         raise InputError(f"{data_root}: no frames for split={split!r}, kind={kind!r}")
-    return _Expected(shapes, scenes_of)
+    return _Expected(shapes, scenes_of, split_of, protocol)
 
 
 def _classify(rel: str, expected: _Expected) -> tuple[tuple[str, str] | None, str, str | None]:
@@ -177,15 +210,17 @@ def _classify(rel: str, expected: _Expected) -> tuple[tuple[str, str] | None, st
 
 
 # -- validation ----------------------------------------------------------------------------------
-def validate(submission, data_root, *, split: str = "all", kind: str = "all", splits=None,
-             limits: Limits = DEFAULT_LIMITS,
+def validate(submission, data_root, *, split: str = "auto", kind: str = "all", splits=None,
+             limits: Limits = DEFAULT_LIMITS, protocol=None, expected: _Expected | None = None,
              sink: Callable[[str, str, np.ndarray], None] | None = None) -> ValidationReport:  # fmt: skip
     """Check a submission against the frames of ``data_root``; returns one report naming every
     problem. ``sink(scene, frame_id, float32 array)`` receives each valid frame while no
-    problem is known yet (scoring uses it; it is not called for a failing submission's rest)."""
+    problem is known yet (scoring uses it; it is not called for a failing submission's rest).
+    ``split``: see :func:`protocol_splits`; ``protocol``: default the repository's file."""
     path = Path(submission)
     report = ValidationReport(str(path))
-    expected = expected_frames(data_root, split=split, kind=kind, splits=splits)
+    if expected is None:
+        expected = expected_frames(data_root, split=split, kind=kind, splits=splits, protocol=protocol)
     report.expected = len(expected.shapes)
     if not path.exists() and not path.is_symlink():
         raise InputError(f"{path}: submission does not exist")
@@ -240,7 +275,7 @@ def _validate_files(path, kind, expected: _Expected, report, limits, sink):
         else:
             text = _read_member(src, ym, limits.max_yaml_bytes, report)
             if text is not None:
-                meta = report.meta = parse_meta(text, report)
+                meta = report.meta = parse_meta(text, report, expected.protocol)
         frames: dict[tuple[str, str], tuple[_Member, str]] = {}
         for m in src.members:
             if m.rel == YAML_NAME:
@@ -343,7 +378,7 @@ def _validate_h5(path, expected: _Expected, report, limits, sink):
         else:
             text = _h5_yaml_bytes(y, limits, report)
             if text is not None:
-                meta = report.meta = parse_meta(text, report)
+                meta = report.meta = parse_meta(text, report, expected.protocol)
         frames = {}
         for rel, obj in datasets.items():
             key, _, bad = _classify(rel + ".npy", expected)  # same naming, without an extension
@@ -375,6 +410,10 @@ def _validate_h5(path, expected: _Expected, report, limits, sink):
             if is_u2 and scale is None:
                 report.add(f"{name}: uint16 prediction but {YAML_NAME} declares no png_scale")
                 continue
+            bad = h5_chunk_problem(obj, shape[0] * shape[1] * size)
+            if bad:
+                report.add(f"{name}: {bad}")
+                continue
             try:
                 if is_f4:
                     arr = np.empty(shape, np.float32)
@@ -392,49 +431,29 @@ def _validate_h5(path, expected: _Expected, report, limits, sink):
 
 
 # -- scoring -------------------------------------------------------------------------------------
-def evaluate_submission(submission, data_root, out, *, methods=None, split: str = "all",
+def evaluate_submission(submission, data_root, out, *, methods=None, split: str = "auto",
                         kind: str = "all", splits=None, limits: Limits = DEFAULT_LIMITS,
-                        command: list[str] | None = None) -> dict:  # fmt: skip
-    """Validate, then score through ``uavid3d evaluate``. Raises :class:`SubmissionError` (with
-    the full report) when anything is wrong; nothing is scored then.
+                        command: list[str] | None = None, protocol=None,
+                        gdem_cache=None) -> dict:  # fmt: skip
+    """Validate, then score as the benchmark protocol says (docs/protocol.md). Raises
+    :class:`SubmissionError` (with the full report) when anything is wrong; nothing is scored
+    then, and ``out`` is left as it was.
 
-    The validated predictions are written to ``out/predictions/<scene>/<frame_id>.npy``
-    (float32, a layout ``uavid3d evaluate --pred`` reads) and scored from there by
-    :func:`uavid3d.bench.evaluate.evaluate` with the submission's ``prediction_kind`` and ``scaling``
-    (or ``methods``); ``out/submission.json`` records the report. Returns evaluate's summary
-    (scene -> method -> metrics and counts); evaluate's files (summary.json, protocol.json, ...)
-    land in ``out``.
+    ``methods`` (default the submission's ``scaling``) are names from ``leaderboard/protocol.yaml``
+    (``protocol``), built with its parameters. Where the dataset has ``val`` and ``test`` frame
+    lists (``split="auto"``), the submission covers both: ``fixed`` and the CSF rough scaling
+    are calibrated on its val predictions (``uavid3d calibrate``; ``out/calibration.json``) and
+    its test frames are scored (``uavid3d evaluate``); ``split="all"`` (or a dataset without
+    those lists) scores every frame, with methods that need no calibration only.
+
+    ``out`` must be absent, empty or an earlier result (:func:`~uavid3d.bench.submission_score.check_out`);
+    it receives ``predictions/<scene>/<frame_id>.npy`` (the scored frames, as ``uavid3d evaluate
+    --pred`` reads them), ``val-predictions/``, ``submission.json`` (the report) and evaluate's
+    files, all at once when the scoring completed. Returns evaluate's summary.
+    ``gdem_cache``: where GDEM tiles are prepared from the ground truth (evaluate's default).
     """
-    import shutil
-    import tempfile
+    from .submission_score import score_submission
 
-    from ..store import atomic_write_json
-
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=".predictions.", dir=out))
-    try:
-        def sink(scene, fid, arr):
-            # <scene>/<frame_id>.npy: unambiguous even where frame ids repeat across scenes.
-            (tmp / scene).mkdir(exist_ok=True)
-            np.save(tmp / scene / f"{fid}.npy", arr, allow_pickle=False)
-
-        report = validate(submission, data_root, split=split, kind=kind, splits=splits,
-                          limits=limits, sink=sink)  # fmt: skip
-        if not report.ok:
-            raise SubmissionError(report)
-        meta = report.meta = report.meta or {}
-        pred = out / "predictions"
-        if pred.exists():
-            shutil.rmtree(pred)
-        os.replace(tmp, pred)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    atomic_write_json(out / "submission.json", report.to_json())
-    from .evaluate import evaluate
-
-    use = list(methods) if methods else list(meta.get("scaling", []))
-    cmd = command or ["uavid3d", "submit", "evaluate", str(submission), "--data", str(data_root),
-                      "--out", str(out)] + (["--methods", *use] if methods else [])  # fmt: skip
-    return evaluate(data_root, pred, use, out, pred_kind=meta.get("prediction_kind"), command=cmd)
+    return score_submission(submission, data_root, out, methods=methods, split=split, kind=kind,
+                            splits=splits, limits=limits, command=command, protocol=protocol,
+                            gdem_cache=gdem_cache)  # fmt: skip

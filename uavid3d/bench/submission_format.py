@@ -14,7 +14,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from .. import PROTOCOL_VERSION
 from ..scaling.base import PRED_KINDS
 
 if TYPE_CHECKING:
@@ -26,7 +25,8 @@ __all__ = ["PREDICTION_KINDS", "YAML_NAME", "parse_meta", "write_submission"]
 PREDICTION_KINDS = tuple(sorted(PRED_KINDS))
 YAML_NAME = "submission.yaml"
 _REQUIRED = ("method", "model", "prediction_kind", "scaling", "protocol_version")
-_OPTIONAL = ("png_scale", "resolution", "authors", "url", "description", "date")
+_OPTIONAL = ("png_scale", "resolution", "authors", "url", "description", "date",
+             "model_revision", "device", "precision")
 _FRAME_RE = re.compile(r"^([A-Za-z0-9][A-Za-z0-9._-]{0,127})\.(npy|png)$")
 _TOKEN_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,127}$")
 
@@ -47,20 +47,20 @@ def _value_problem(a: np.ndarray, kind: str | None) -> str | None:
     return None
 
 
-def _known_scaling() -> set[str]:
-    """Method names of the scaling registry."""
-    from ..scaling import list_methods
+def _scaling_problems(sc, kind, protocol) -> list[str]:
+    """The requested methods must be names of the benchmark protocol (no ``name:key=value``
+    specs: the benchmark, not the submitter, sets parameters and calibration); ``none`` keeps
+    the scale of metric predictions only."""
+    problems = [f"{YAML_NAME}: {p}" for p in protocol.check_names(sc)]
+    if "none" in sc and kind in PREDICTION_KINDS and kind != "metric-depth":
+        problems.append(f"{YAML_NAME}: scaling 'none' keeps the scale of metric-depth predictions; "
+                        f"a {kind} prediction has none to keep")  # fmt: skip
+    return problems
 
-    return set(list_methods())
 
-
-def _method_name(spec: str) -> str:
-    """``name`` of a method spec ``name:key=value,...`` (as ``uavid3d evaluate`` takes them)."""
-    return spec.split(":", 1)[0].strip()
-
-
-def parse_meta(text: bytes, report: ValidationReport) -> dict | None:
-    """The checked ``submission.yaml`` mapping, or None after adding its problems to ``report``."""
+def parse_meta(text: bytes, report: ValidationReport, protocol=None) -> dict | None:
+    """The checked ``submission.yaml`` mapping, or None after adding its problems to ``report``;
+    ``protocol``: the :class:`~uavid3d.bench.protocol.BenchProtocol` (default: the repository's)."""
     import yaml
 
     try:
@@ -80,6 +80,10 @@ def parse_meta(text: bytes, report: ValidationReport) -> dict | None:
     if not isinstance(meta, dict):
         report.add(f"{YAML_NAME}: must be a mapping of keys to values")
         return None
+    if protocol is None:
+        from .protocol import load_protocol
+
+        protocol = load_protocol()
     n0 = len(report.problems)
     missing = [k for k in _REQUIRED if k not in meta]
     if missing:
@@ -87,7 +91,8 @@ def parse_meta(text: bytes, report: ValidationReport) -> dict | None:
     unknown = sorted(str(k) for k in meta if k not in _REQUIRED + _OPTIONAL)
     if unknown:
         report.add(f"{YAML_NAME}: unknown keys {unknown} (known: {list(_REQUIRED + _OPTIONAL)})")
-    for k in ("method", "model", "url", "description", "date"):
+    for k in ("method", "model", "url", "description", "date", "model_revision", "device",
+              "precision"):
         if k in meta and not (isinstance(meta[k], str) and 0 < len(meta[k]) <= 2000):
             report.add(f"{YAML_NAME}: {k} must be a non-empty string")
     if "authors" in meta and not (isinstance(meta["authors"], str) or (
@@ -103,12 +108,11 @@ def parse_meta(text: bytes, report: ValidationReport) -> dict | None:
         if not (isinstance(sc, list) and sc and all(isinstance(x, str) for x in sc)):
             report.add(f"{YAML_NAME}: scaling must be a non-empty list of method names")
         else:
-            unknown_m = sorted({_method_name(x) for x in sc} - _known_scaling())
-            if unknown_m:
-                report.add(f"{YAML_NAME}: unknown scaling methods {unknown_m} (known: {sorted(_known_scaling())})")
+            for p in _scaling_problems(sc, kind, protocol):
+                report.add(p)
     pv = meta.get("protocol_version")
-    if "protocol_version" in meta and str(pv) != PROTOCOL_VERSION:
-        report.add(f"{YAML_NAME}: protocol_version {pv!r} differs from this benchmark's {PROTOCOL_VERSION!r}")
+    if "protocol_version" in meta and str(pv) != protocol.version:
+        report.add(f"{YAML_NAME}: protocol_version {pv!r} differs from this benchmark's {protocol.version!r}")
     if "png_scale" in meta:
         v = meta["png_scale"]
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (0 < v < 1e9) or v != v:

@@ -102,6 +102,9 @@ class _Folder:
                     report.add(f"{rel}/: sub-folder refused (only <scene>/ folders, one level)")
             elif not stat.S_ISREG(st.st_mode):
                 report.add(f"{rel}: not a regular file (device, socket or FIFO) refused")
+            elif st.st_nlink > 1:
+                # A hard link is another name of a file elsewhere (the GT, a server file).
+                report.add(f"{rel}: file with {st.st_nlink} hard links refused")
             else:
                 self.members.append(_Member(rel, rel, st.st_size))
 
@@ -109,8 +112,9 @@ class _Folder:
     def open(self, m: _Member, cap: int) -> Iterator[_Capped]:
         fd = os.open(self.path / m.rel, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
         with os.fdopen(fd, "rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise OSError("not a regular file")
+            st = os.fstat(f.fileno())
+            if not stat.S_ISREG(st.st_mode) or st.st_nlink > 1:
+                raise OSError("not a regular file with one link")
             yield _Capped(f, cap)
 
     def close(self):
@@ -362,8 +366,38 @@ def _h5_storage_problem(obj) -> str | None:
     return None
 
 
+def h5_chunk_problem(obj, max_bytes: int) -> str | None:
+    """Why reading dataset ``obj`` could make HDF5 allocate more than ``max_bytes`` (one
+    frame), checked from its layout and chunk index before any read: a chunk is inflated
+    whole, so a 96x192 frame in one 3.8 GiB deflate chunk is a decompression bomb."""
+    import math
+
+    import h5py
+
+    dcpl = obj.get_create_plist()
+    if dcpl.get_layout() != h5py.h5d.CHUNKED:
+        return None  # contiguous / compact: exactly the dataset's bytes
+    chunk, shape = tuple(dcpl.get_chunk()), tuple(obj.shape)
+    raw = math.prod(chunk) * obj.get_type().get_size()
+    if len(chunk) != len(shape) or any(c > max(s, 1) for c, s in zip(chunk, shape, strict=True)) or raw > max_bytes:
+        return f"HDF5 chunk shape {chunk} ({raw} bytes) exceeds the frame {shape}; refused unread"
+    n = obj.get_num_chunks()
+    if n > math.prod(math.ceil(s / c) for s, c in zip(shape, chunk, strict=True)):
+        return f"HDF5 dataset declares {n} chunks, more than its shape {shape} holds; refused"
+    cap = raw + raw // 100 + 4096  # deflate's worst-case growth, fletcher32's 4 bytes
+    for i in range(n):
+        if obj.get_chunk_info(i).size > cap:
+            return f"HDF5 chunk {i} declares {obj.get_chunk_info(i).size} stored bytes, over {cap}; refused"
+    return None
+
+
 def _h5_yaml_bytes(obj, limits, report) -> bytes | None:
     import h5py
+
+    bad = h5_chunk_problem(obj, limits.max_yaml_bytes)
+    if bad:
+        report.add(f"/{YAML_NAME}: {bad}")
+        return None
 
     tid = obj.get_type()
     cls, size = tid.get_class(), tid.get_size()

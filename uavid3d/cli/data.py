@@ -29,12 +29,20 @@ def _register_pack(sub) -> None:
     p.add_argument("--compression", choices=COMPRESSIONS, default="none",
                    help="chunk compression (default none: fastest to read)")  # fmt: skip
     p.add_argument("--overwrite", action="store_true", help="repack up-to-date shards too")
+    p.add_argument("--verify", action="store_true", help="pack nothing: check every frame of the "
+                   "shards against its checksums (exit 1 naming each corrupt shard and frame)")  # fmt: skip
     p.set_defaults(func=_main_pack)
 
 
 def _main_pack(args) -> int:
-    from ..data.packed import pack_dataset
+    from ..data.packed import pack_dataset, verify_shards
 
+    if args.verify:
+        n, problems = verify_shards(args.root, args.out)
+        for pr in problems:
+            print(f"FAIL {pr}")
+        print(f"{'FAIL' if problems else 'ok'}: {n} shard(s), {len(problems)} problem(s)")
+        return 1 if problems else 0
     paths = pack_dataset(args.root, args.out, scenes=args.scene, compression=args.compression,
                          overwrite=args.overwrite, progress=True)  # fmt: skip
     for p in paths:

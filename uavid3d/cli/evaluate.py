@@ -62,7 +62,8 @@ def _register_evaluate(sub) -> None:
     p.add_argument("--data", required=True, help=DATA_HELP)
     p.add_argument("--pred", required=True, help=PRED_HELP)
     p.add_argument("--methods", nargs="+", required=True,
-                   help="method names or specs name:key=value,... (e.g. tandepth:csf.size=full)")  # fmt: skip
+                   help="method names or specs name:key=value,... (e.g. tandepth:csf.size=full; "
+                   "none: metric-depth predictions as they are)")  # fmt: skip
     p.add_argument("--out", required=True, help="results folder")
     p.add_argument("--calibration", help="calib.json from `uavid3d calibrate` (fixed, and the "
                    "CSF rough scaling of camera-height and tandepth)")  # fmt: skip

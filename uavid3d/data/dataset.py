@@ -100,7 +100,8 @@ class UAVid3D:
         layout: ``"files"``, ``"packed"`` (HDF5 shards from ``uavid3d pack``) or ``"auto"``
             (a scene's shard where it exists, else its files).
         packed_dir: folder of the shards, default ``ROOT/packed``.
-        checksum: verify every scene's manifest on construction (slow on big data).
+        checksum: verify every scene's manifest on construction (slow on big data), and each
+            packed frame's arrays against the shard's per-frame checksums on every read.
 
     Raises:
         DatasetNotFoundError: ``root`` holds no dataset (the message says how to get one).
@@ -136,6 +137,7 @@ class UAVid3D:
         self.transforms = transforms
         self.packed_dir = Path(packed_dir) if packed_dir is not None else self.root / "packed"
 
+        self.checksum = checksum
         self.index = self._read_index()
         if checksum:
             problems = verify(self.root)
@@ -169,7 +171,7 @@ class UAVid3D:
                     f"{shard}: missing packed shard of scene {scene_id!r}; run "
                     f"`uavid3d pack {self.root}` (or use layout='files')"
                 )
-            return PackedScene(shard, scene_dir=self.root / scene_id)
+            return PackedScene(shard, scene_dir=self.root / scene_id, checksum=self.checksum)
         if not (self.root / scene_id).is_dir():
             raise StoreError(
                 f"{self.root / scene_id}: scene folder missing (and no shard {shard}). {HOW_TO_GET}"

@@ -3,13 +3,19 @@
 Layout of ``<packed_dir>/<scene>.h5`` (default ``packed_dir`` = ``ROOT/packed``, outside the
 scene folders so the scene manifests stay as they are)::
 
-    attrs   format = "uavid3d-packed/1", scene_id, scene_json (scene.json text),
+    attrs   format = "uavid3d-packed/2", scene_id, scene_json (scene.json text),
             frames_csv (frames.csv text), manifest_sha256 (of the scene's MANIFEST.json
             at packing time), uavid3d_version
     frame_id  (N,) str
     rgb       (N, H, W, 3) uint8, one chunk per frame
     depth     (N, H, W) uint16 (png16 scenes, metres = value / depth_scale) or float32 (npy
               scenes), one chunk per frame
+    rgb_sha256, depth_sha256  (N,) str: sha256 of each frame's stored array (C order bytes)
+
+A flipped byte in a shard's data decodes silently to wrong pixels (924 m off, once), so every
+frame carries the checksums of its arrays: ``UAVid3D(..., checksum=True)`` checks them on every
+read and ``uavid3d pack --verify ROOT`` checks every frame; a mismatch is a ``StoreError``
+naming the shard and the frame. Shards of format 1 (no checksums) are repacked.
 
 Depth is kept in its stored encoding and decoded exactly as the file layout decodes it, so both
 layouts give the same samples bit for bit. A shard is self-contained (metadata included), so the
@@ -28,9 +34,10 @@ import os
 import tempfile
 from pathlib import Path
 
-__all__ = ["FORMAT", "COMPRESSIONS", "shard_path", "pack_scene", "pack_dataset", "PackedScene"]
+__all__ = ["FORMAT", "COMPRESSIONS", "shard_path", "pack_scene", "pack_dataset", "PackedScene",
+           "verify_shards"]
 
-FORMAT = "uavid3d-packed/1"
+FORMAT = "uavid3d-packed/2"
 COMPRESSIONS = ("none", "lzf", "gzip")
 
 
@@ -80,15 +87,28 @@ def pack_scene(scene_dir, out_path, *, compression: str = "none", check: bool = 
                                    compression=comp)  # fmt: skip
             dep = f.create_dataset("depth", (n, H, W), depth_dtype, chunks=(1, H, W),
                                    compression=comp)  # fmt: skip
+            sums = {"rgb": [], "depth": []}
             for i, r in enumerate(scene.frames):
-                rgb[i] = scene.load_rgb(r.frame_id)
-                dep[i] = _raw_depth(scene, r.frame_id, depth_dtype)
+                a, d = scene.load_rgb(r.frame_id), _raw_depth(scene, r.frame_id, depth_dtype)
+                rgb[i], dep[i] = a, d
+                sums["rgb"].append(_sha(rgb[i]))  # of what the shard holds, read back
+                sums["depth"].append(_sha(dep[i]))
+            for k, v in sums.items():
+                f.create_dataset(f"{k}_sha256", data=v, dtype=h5py.string_dtype())
         os.replace(tmp, out_path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
         raise
     return out_path
+
+
+def _sha(a) -> str:
+    import hashlib
+
+    import numpy as np
+
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
 
 def _raw_depth(scene, frame_id, dtype):
@@ -147,7 +167,8 @@ def _shard_is_current(shard, scene_dir) -> bool:
 
     try:
         with h5py.File(shard, "r") as f:
-            return f.attrs.get("manifest_sha256") == sha256_file(Path(scene_dir) / "MANIFEST.json")
+            return (f.attrs.get("format") == FORMAT
+                    and f.attrs.get("manifest_sha256") == sha256_file(Path(scene_dir) / "MANIFEST.json"))  # fmt: skip
     except (OSError, FileNotFoundError):
         return False
 
@@ -158,7 +179,7 @@ class PackedScene:
 
     layout = "packed"
 
-    def __init__(self, path, *, scene_dir=None):
+    def __init__(self, path, *, scene_dir=None, checksum: bool = False):
         import h5py
 
         from ..store import FrameRecord, SceneMeta, StoreError, sha256_file
@@ -168,12 +189,15 @@ class PackedScene:
             with h5py.File(self.path, "r") as f:
                 fmt = f.attrs.get("format")
                 if fmt != FORMAT:
-                    raise StoreError(f"{self.path}: not a uavid3d shard (format {fmt!r}, want {FORMAT!r})")
+                    raise StoreError(f"{self.path}: not a uavid3d shard of format {FORMAT!r} ({fmt!r}); "
+                                     "repack with `uavid3d pack ROOT --overwrite`")  # fmt: skip
                 meta = SceneMeta.from_json(json.loads(f.attrs["scene_json"]), name=f"{self.path}:scene.json")
                 text = f.attrs["frames_csv"]
                 digest = f.attrs["manifest_sha256"]
                 ids = [s.decode() if isinstance(s, bytes) else s for s in f["frame_id"][()]]
                 shapes = (f["rgb"].shape, f["depth"].shape)
+                self._sums = {k: [_str(x) for x in f[f"{k}_sha256"][()]] for k in ("rgb", "depth")}
+                chunks = (f["rgb"].chunks, f["depth"].chunks)
         except OSError as e:
             raise StoreError(f"{self.path}: unreadable shard ({e})") from e
         H, W = meta.image_size
@@ -183,8 +207,11 @@ class PackedScene:
                 self.frames.append(FrameRecord.from_row(row, W, H))
             except (KeyError, ValueError, TypeError) as e:
                 raise StoreError(f"{self.path}: frames_csv line {i}: {e}") from e
-        if ids != [r.frame_id for r in self.frames] or shapes != ((len(ids), H, W, 3), (len(ids), H, W)):
-            raise StoreError(f"{self.path}: frame ids or array shapes disagree with its frames_csv")
+        if (ids != [r.frame_id for r in self.frames] or shapes != ((len(ids), H, W, 3), (len(ids), H, W))
+                or chunks != ((1, H, W, 3), (1, H, W))
+                or any(len(v) != len(ids) for v in self._sums.values())):  # fmt: skip
+            raise StoreError(f"{self.path}: frame ids, array shapes, chunks or checksums disagree with "
+                             "its frames_csv")  # fmt: skip
         if scene_dir is not None and (Path(scene_dir) / "MANIFEST.json").exists():
             if sha256_file(Path(scene_dir) / "MANIFEST.json") != digest:
                 raise StoreError(
@@ -192,6 +219,7 @@ class PackedScene:
                     f"run `uavid3d pack {Path(scene_dir).parent} --overwrite`"
                 )
         self.meta = meta
+        self.checksum = checksum
         self._row = {fid: i for i, fid in enumerate(ids)}
         self._f = None
         self._pid = None
@@ -205,13 +233,26 @@ class PackedScene:
             self._pid = os.getpid()
         return self._f
 
+    def _read(self, key: str, frame_id: str, check: bool):
+        from ..store import StoreError
+
+        i = self._row[frame_id]
+        try:
+            a = self._handle()[key][i]
+        except OSError as e:  # a corrupt compressed chunk
+            raise StoreError(f"{self.path}: frame {frame_id}: {key} unreadable ({e})") from e
+        if check and _sha(a) != self._sums[key][i]:
+            raise StoreError(f"{self.path}: frame {frame_id}: {key} checksum mismatch (corrupt "
+                             "shard; repack with `uavid3d pack ROOT --overwrite`)")  # fmt: skip
+        return a
+
     def rgb(self, frame_id: str):
-        return self._handle()["rgb"][self._row[frame_id]]
+        return self._read("rgb", frame_id, self.checksum)
 
     def depth(self, frame_id: str):
         import numpy as np
 
-        raw = self._handle()["depth"][self._row[frame_id]]
+        raw = self._read("depth", frame_id, self.checksum)
         if raw.dtype == np.uint16:
             # Same arithmetic as store.decode_depth_png, so both layouts agree bit for bit.
             return (raw.astype(np.float32) / np.float32(self.meta.depth_scale)).astype(np.float32)
@@ -226,3 +267,42 @@ class PackedScene:
         d = dict(self.__dict__)
         d["_f"], d["_pid"] = None, None
         return d
+
+    def verify(self) -> list[str]:
+        """Every frame's arrays against their checksums: the problems, one line each."""
+        from ..store import StoreError
+
+        problems = []
+        for fid in self._row:
+            for key in ("rgb", "depth"):
+                try:
+                    self._read(key, fid, True)
+                except StoreError as e:
+                    problems.append(str(e))
+        return problems
+
+
+def _str(x) -> str:
+    return x.decode() if isinstance(x, bytes) else str(x)
+
+
+def verify_shards(root, packed_dir=None) -> tuple[int, list[str]]:
+    """``uavid3d pack --verify ROOT``: (shards checked, problems) over ``ROOT/packed/*.h5``."""
+    from ..store import StoreError
+
+    d = Path(packed_dir) if packed_dir is not None else Path(root) / "packed"
+    shards = sorted(d.glob("*.h5"))
+    if not shards:
+        raise StoreError(f"{d}: no shards to verify; run `uavid3d pack {root}`")
+    problems = []
+    for p in shards:
+        try:
+            sc = PackedScene(p)
+        except StoreError as e:
+            problems.append(str(e))
+            continue
+        try:
+            problems += sc.verify()
+        finally:
+            sc.close()
+    return len(shards), problems

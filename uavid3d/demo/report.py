@@ -53,7 +53,9 @@ def write_report(out: Path, results, datasets, build_info, timings) -> Path:
              "pre{background:#f6f6f6;padding:8px}</style>",
              "<h1>uavid3d demo report</h1>",
              "<p>Synthetic world (exact ground truth), built through the real pipeline, scored "
-             "with protocol 1.0 against the built depth labels.</p>"]  # fmt: skip
+             "with protocol 1.0 (docs/protocol.md) against the built depth labels. In each table "
+             "'own' is the share of frames a method scaled itself (no fallback); the second "
+             "table gives the metrics over those frames alone.</p>"]  # fmt: skip
     for model, by_scene in results.items():
         parts.append(f"<h2>Model {html.escape(model)}</h2>")
         for scene, d in by_scene.items():

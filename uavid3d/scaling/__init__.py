@@ -5,8 +5,9 @@
 >>> res = m.recover(rel_disparity, Frame(camera, cam_from_world, agl=45.0, tiles=tiles))  # doctest: +SKIP
 >>> res.depth, res.scale, res.shift, res.n_anchors, res.fallback                          # doctest: +SKIP
 
-Methods: ``reference-median``, ``reference-lsq`` (offline, need GT), ``fixed``,
-``camera-height``, ``tandepth``, ``tandepth-robust``, ``temporal`` / ``tandepth-temporal``.
+Methods: ``reference-median``, ``reference-lsq`` (offline, need GT), ``none`` (metric
+predictions as they are), ``fixed``, ``camera-height``, ``tandepth``, ``tandepth-robust``,
+``temporal`` / ``tandepth-temporal``.
 What the benchmark needs to know about each (offline or online, needs GDEM tiles, needs a
 calibration, its fallback) lives on the method class: ``method_info(name)``,
 ``list_methods(offline=...)``, ``is_offline(spec)``.

@@ -4,7 +4,7 @@ it returns, the calibration file, the protocol's disparity -> depth policy, and 
 A method turns a relative prediction ``rel`` (H, W) at the frame's size into metric z-depth.
 Methods that fit in disparity space (all but ``reference-median``) return ``s * rel + t``
 inverted; an aligned disparity <= 0 (or non-finite) becomes ``1 / max_depth`` of the frame's
-depth range, the benchmark's policy (DESIGN.md section 5), so ``depth`` is always positive and
+depth range, the benchmark's policy (docs/protocol.md), so ``depth`` is always positive and
 finite; the evaluator clamps it to the range afterwards.
 """
 
@@ -235,7 +235,7 @@ def register_method(cls):
 
 def _load_all():
     # Importing the method modules registers them.
-    from . import camera_height, fixed, reference, tandepth, temporal  # noqa: F401
+    from . import camera_height, fixed, none, reference, tandepth, temporal  # noqa: F401
 
 
 @dataclass(frozen=True)

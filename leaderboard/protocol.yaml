@@ -1,0 +1,115 @@
+# The benchmark protocol of `uavid3d submit evaluate` (docs/protocol.md). A submission's
+# `scaling` names methods from `methods`; each runs with exactly the parameters below and a
+# calibration the benchmark computes on the submission's own `calibration_split` predictions
+# (never the submitter's). Metrics, depth range, resize, clamp and disparity policy are those of
+# docs/protocol.md. Changing anything here (a method, a parameter, a split) changes `version`.
+version: '1.0'
+document: docs/protocol.md
+calibration_split: val
+score_split: test
+methods:
+  none: {}
+  reference-lsq: {}
+  reference-median: {}
+  fixed: {}
+  camera-height:
+    csf:
+      cloth_resolution: 1.5
+      class_threshold: 0.5
+      rigidness: 1
+      time_step: 0.65
+      iterations: 500
+      slope_smooth: true
+      central_rows: 35
+      size: [64, 128]
+      max_range_factor: 8.0
+      range_margin: 2.0
+      trim_quantile: 0.002
+      trim_pad: 0.05
+      max_cloth_nodes: 2000000
+      threads: 1
+      detrend: quadratic
+      detrend_bin_m: 10.0
+    use_csf: true
+    use_normals: true
+    max_normal_angle: 25.0
+    min_pixels: 50
+    fallback: fixed
+  tandepth:
+    csf:
+      cloth_resolution: 1.5
+      class_threshold: 0.5
+      rigidness: 1
+      time_step: 0.65
+      iterations: 500
+      slope_smooth: true
+      central_rows: 35
+      size: [64, 128]
+      max_range_factor: 8.0
+      range_margin: 2.0
+      trim_quantile: 0.002
+      trim_pad: 0.05
+      max_cloth_nodes: 2000000
+      threads: 1
+      detrend: quadratic
+      detrend_bin_m: 10.0
+    use_csf: true
+    min_anchors: 10
+    window: [5, 7]
+    rel_threshold: 0.04
+    fallback: camera-height
+  tandepth-robust:
+    csf:
+      cloth_resolution: 1.5
+      class_threshold: 0.5
+      rigidness: 1
+      time_step: 0.65
+      iterations: 500
+      slope_smooth: true
+      central_rows: 35
+      size: [64, 128]
+      max_range_factor: 8.0
+      range_margin: 2.0
+      trim_quantile: 0.002
+      trim_pad: 0.05
+      max_cloth_nodes: 2000000
+      threads: 1
+      detrend: quadratic
+      detrend_bin_m: 10.0
+    use_csf: true
+    min_anchors: 10
+    window: [5, 7]
+    rel_threshold: 0.04
+    fallback: camera-height
+    edge_tol: 0.08
+    edge_window: 5
+    loss: tukey
+    unmasked_fallback: true
+  tandepth-temporal:
+    base: tandepth
+    base_params:
+      csf:
+        cloth_resolution: 1.5
+        class_threshold: 0.5
+        rigidness: 1
+        time_step: 0.65
+        iterations: 500
+        slope_smooth: true
+        central_rows: 35
+        size: [64, 128]
+        max_range_factor: 8.0
+        range_margin: 2.0
+        trim_quantile: 0.002
+        trim_pad: 0.05
+        max_cloth_nodes: 2000000
+        threads: 1
+        detrend: quadratic
+        detrend_bin_m: 10.0
+      use_csf: true
+      min_anchors: 10
+      window: [5, 7]
+      rel_threshold: 0.04
+      fallback: camera-height
+    alpha: 0.5
+    alpha_fallback: 0.1
+    max_gap: 5
