@@ -433,7 +433,13 @@ def read_dataset(root: str | os.PathLike) -> tuple[dict, list[Scene]]:
         index = json.loads(path.read_text())
     except json.JSONDecodeError as e:
         raise StoreError(f"{path}: not valid JSON ({e})") from e
-    return index, [read_scene(root / s) for s in index.get("scenes", [])]
+    except OSError as e:
+        raise StoreError(f"{path}: cannot read ({e.strerror})") from None
+    scenes = index.get("scenes", []) if isinstance(index, dict) else None
+    if not isinstance(scenes, list) or not all(isinstance(s, str) for s in scenes):
+        raise StoreError(f"{path}: must be a JSON object whose 'scenes' is a list of scene folder "
+                         f"names, got {type(index).__name__ if scenes is None else scenes!r}")  # fmt: skip
+    return index, [read_scene(root / s) for s in scenes]
 
 
 def verify(path: str | os.PathLike) -> list[str]:

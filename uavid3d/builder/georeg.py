@@ -10,7 +10,7 @@ correspondences come from GCPs or the flight log):
      in the model (``pycolmap.estimate_triangulation``), then
      ``pycolmap.estimate_sim3d_robust`` (LO-RANSAC) maps model -> world;
    * otherwise the flight log (GPS per frame): camera centres -> GPS positions. A straight
-     flight line leaves the roll about the line free (DESIGN.md section 7: the Sim3 is
+     flight line leaves the roll about the line free (the Sim3 from positions alone is
      degenerate), so in that case the roll comes from the ground: the SfM cloud's plane normal
      is mapped to world up.
 
@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InputError
-from ..geo.crs import same_crs
+from ..geo.crs import parse_crs, same_crs
 from ..geo.gcp import read_gcp_file
 from ..geo.lidar import lidar_bounds, lidar_crs, read_lidar
 from ..mvs.qa import distance_stats
@@ -106,13 +106,20 @@ def resolve_shift(recipe) -> np.ndarray:
         return np.asarray(gs, dtype=np.float64)
     g = recipe.georef
     if g.lidar is not None:
-        lo, hi = lidar_bounds(recipe.resolve_glob(g.lidar.files))
+        lo, hi = lidar_bounds(recipe.resolve_glob(g.lidar.files), to_crs=recipe.location.crs,
+                              las_crs=_declared_lidar_crs(recipe))  # fmt: skip
         c = (lo + hi) / 2
     elif g.gcp is not None:
         c = np.mean([r["geo"] for r in read_gcp_file(recipe.resolve(g.gcp.file)).rows], axis=0)
     else:
         return np.zeros(3)
     return np.array([np.round(c[0] / 1000) * 1000, np.round(c[1] / 1000) * 1000, 0.0])
+
+
+def _declared_lidar_crs(recipe):
+    """``georef.lidar.crs`` as a pyproj CRS (None: the tiles' own, from their headers)."""
+    crs = recipe.georef.lidar.crs if recipe.georef.lidar is not None else None
+    return None if crs is None else parse_crs(crs, f"{recipe.name}: georef.lidar.crs")
 
 
 def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwrite: bool = False,
@@ -212,8 +219,10 @@ class _Run:
 
         lid, m = self.recipe.georef.lidar, self.conf["lidar_margin_m"]
         lo, hi = src.min(0) - m, src.max(0) + m
+        # Reprojected from the tiles' CRS (georef.lidar.crs or their headers) to location.crs.
         L, C = read_lidar(self.recipe.resolve_glob(lid.files), shift=self.shift,
-                          bbox=(lo[0], lo[1], hi[0], hi[1]), height_offset=lid.height_offset_m)  # fmt: skip
+                          bbox=(lo[0], lo[1], hi[0], hi[1]), height_offset=lid.height_offset_m,
+                          to_crs=self.recipe.location.crs, las_crs=_declared_lidar_crs(self.recipe))  # fmt: skip
         if len(L) == 0:
             raise InputError(f"{self.recipe.name}: no LiDAR points of {lid.files} lie under the reconstruction "
                              "after the initial alignment (wrong CRS, shift or GCPs?)")  # fmt: skip

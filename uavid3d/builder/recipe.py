@@ -57,7 +57,7 @@ import yaml
 
 from .common import RecipeError
 from .sparse import confs as _sparse_confs
-from .validate import FORMAT, check_semantics, section, suggest
+from .validate import FORMAT, check_semantics, check_stated, section, suggest
 
 __all__ = [
     "RecipeError",
@@ -81,6 +81,8 @@ __all__ = [
 ]
 
 _SPARSE = _sparse_confs["default"]
+# What a folder named in ``georef.lidar.files`` / ``gdem.files`` stands for.
+FOLDER_EXTENSIONS = (".las", ".laz", ".tif", ".tiff", ".vrt")
 
 
 # -- schema ----------------------------------------------------------------------------------
@@ -243,11 +245,17 @@ class Recipe:
 
     def resolve_glob(self, patterns: list[str]) -> list[Path]:
         """Files of a list of paths/patterns. A pattern matching nothing adds nothing; a plain
-        path is kept even when missing (so the check names it); nothing at all -> the first."""
+        path is kept even when missing (so the check names it); a folder gives its LiDAR and
+        DEM files (``FOLDER_EXTENSIONS``: tiles as states publish them); nothing at all -> the
+        first."""
         out: list[Path] = []
         for pat in patterns:
             if glob.has_magic(pat):
                 out += [Path(h) for h in sorted(glob.glob(str(self.resolve(pat))))]
+            elif self.resolve(pat).is_dir():
+                found = [q for q in sorted(self.resolve(pat).iterdir())
+                         if q.is_file() and q.suffix.lower() in FOLDER_EXTENSIONS]  # fmt: skip
+                out += found or [self.resolve(pat)]  # an empty folder: kept, so the check names it
             else:
                 out.append(self.resolve(pat))
         return sorted(set(out)) if out else [self.resolve(patterns[0])] if patterns else []
@@ -277,6 +285,7 @@ def parse_recipe(data, *, path: str | Path | None = None, inputs: str | Path | N
         raise RecipeError(f"{fname}: empty recipe")
     r = section(Recipe, data, "", fname)
     check_semantics(r, fname)
+    check_stated(data, r, fname)
     r.path = Path(path) if path is not None else None
     base = Path(path).resolve().parent if path is not None else Path.cwd()
     if inputs is not None:

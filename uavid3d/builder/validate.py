@@ -13,7 +13,7 @@ from typing import Any, Literal
 
 from .common import RecipeError
 
-__all__ = ["FORMAT", "suggest", "section", "check_semantics"]
+__all__ = ["FORMAT", "suggest", "section", "check_semantics", "check_stated"]
 
 FORMAT = 1
 _ID = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
@@ -184,8 +184,22 @@ def _check_presets(r, fname: str) -> None:
             _bad(fname, f"dense.{k}", f"must be >= {least}, got {v}")
 
 
+def _check_template(fname: str, key: str, value: str | None) -> None:
+    """A path with ``{sequence}`` in it: any other field in braces is a typo."""
+    if value is None:
+        return
+    try:
+        value.format(sequence="x")
+    except (KeyError, IndexError, ValueError) as e:
+        what = f"{{{e.args[0]}}}" if isinstance(e, KeyError) else str(e)
+        _bad(fname, key, f"may hold only '{{sequence}}' in braces, got {value!r} ({what})")
+
+
 def _check_georef(r, fname: str) -> None:
     g, datum = r.georef, r.location.vertical_datum
+    _check_template(fname, "masks", r.masks)
+    if g.flightlog is not None:
+        _check_template(fname, "georef.flightlog.files", g.flightlog.files)
     if g.flightlog is not None and "{sequence}" not in g.flightlog.files and len(r.sequences) > 1:
         _bad(fname, "georef.flightlog.files", "must contain '{sequence}' when the scene has several sequences")
     if g.flightlog is not None and g.flightlog.vertical_datum != datum and g.flightlog.height_offset_m is None:
@@ -223,3 +237,17 @@ def check_semantics(r, fname: str) -> None:
     _check_presets(r, fname)
     _check_georef(r, fname)
     _check_crs(r, fname)
+
+
+def check_stated(data: dict, r, fname: str) -> None:
+    """Keys that must be written out, not left to their defaults: the altitude datum of a DJI
+    ``.SRT`` flight record (DJI writes ``abs_alt`` above the WGS84 ellipsoid on some drones,
+    above EGM96 mean sea level on others; docs/conventions.md, "Flight records")."""
+    fl = r.georef.flightlog
+    if fl is None or not fl.files.lower().endswith(".srt"):
+        return
+    raw = (data.get("georef") or {}).get("flightlog") or {}
+    if "vertical_datum" not in raw:
+        _bad(fname, "georef.flightlog.vertical_datum",
+             "must be stated for a DJI .SRT flight record: its abs_alt is above the WGS84 "
+             "ellipsoid on some drones, above EGM96 (mean sea level) on others")  # fmt: skip

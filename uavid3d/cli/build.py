@@ -9,7 +9,7 @@ import sys
 def _cmd_build(args) -> int:
     from ..builder.common import BuildError
     from ..builder.executor import make_executor
-    from ..builder.inputs import require_inputs
+    from ..builder.inputs import check_workdir, require_inputs
     from ..builder.pipeline import run_build
     from ..builder.recipe import RecipeError, load_recipes
 
@@ -20,6 +20,7 @@ def _cmd_build(args) -> int:
             raise RecipeError(f"{args.recipe}: no scene named {', '.join(args.scene)}")
     for r in recipes:  # every scene's inputs before any work
         require_inputs(r)
+    check_workdir(args.workdir)
     with make_executor(args.scheduler, args.workers) as ex:
         for r in recipes:
             try:

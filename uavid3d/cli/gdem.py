@@ -21,7 +21,8 @@ def register(sub) -> None:
 
 def _add_prepare(gs) -> None:
     pp = gs.add_parser("prepare", help="DEM GeoTIFF -> densified tiles in a scene's world frame")
-    pp.add_argument("dem", help="DEM GeoTIFF (e.g. a TanDEM-X or Copernicus tile)")
+    pp.add_argument("dem", nargs="+", help="DEM GeoTIFF (e.g. a TanDEM-X or Copernicus tile); "
+                    "several tiles, a folder of them or a GDAL .vrt are mosaicked")  # fmt: skip
     pp.add_argument("--scene", required=True, help="scene folder (scene.json, frames.csv)")
     pp.add_argument("--out", help="tile folder (default SCENE_DIR/../gdem_tiles/<scene>)")
     pp.add_argument("--density", type=float, default=0.05, help="points per m^2 (default 0.05)")
@@ -45,17 +46,21 @@ def _add_prepare(gs) -> None:
 
 
 def _cmd_prepare(a) -> int:
+    from ..errors import InputError
     from ..geo.prepare import PrepareConfig, apply_stated_offset, prepare_for_scene
     from ..store import read_scene
 
     scene = read_scene(a.scene)
+    dem = a.dem[0] if len(a.dem) == 1 else a.dem
+    if a.out and Path(a.out).exists() and not Path(a.out).is_dir():
+        raise InputError(f"{a.out}: --out names an existing file; the tile store is a folder")
     cfg = PrepareConfig(density=a.density, seed=a.seed, tile_size=a.tile_size, area=a.area,
                         margin_m=a.margin, datum_tol_m=a.datum_tol, dem_datum=a.dem_datum,
                         vertical_offset_m=a.vertical_offset, geoid_grid=a.geoid_grid)  # fmt: skip
-    note = apply_stated_offset(scene, cfg, a.dem)
+    note = apply_stated_offset(scene, cfg, dem)
     if note:
         print(note)
-    st = prepare_for_scene(a.dem, scene, cfg, out=a.out, bounds=a.bounds, lidar=a.lidar,
+    st = prepare_for_scene(dem, scene, cfg, out=a.out, bounds=a.bounds, lidar=a.lidar,
                            overwrite=a.overwrite)  # fmt: skip
     print(describe(st.index, st.root))
     return 0
@@ -76,6 +81,13 @@ def describe(ix: dict, root) -> str:
              f"({d.get('area')} area, {d.get('n_triangles')} triangles)",
              f"points     {ix['n_points']} in {len(ix['tiles'])} tiles of "
              f"{ix['tiling']['tile_size']} m"]  # fmt: skip
+    dm = ix.get("dem", {})
+    if dm.get("n_implausible") or dm.get("n_known_nodata") or len(dm.get("files", [])) > 1:
+        lines.append(f"holes      {dm.get('n_nodata')} DEM nodes without a height (nodata), of them "
+                     f"{dm.get('n_known_nodata', 0)} at a product's nodata value and "
+                     f"{dm.get('n_implausible', 0)} outside the plausible range; never points")  # fmt: skip
+    if len(dm.get("files", [])) > 1:
+        lines.append(f"mosaic     {len(dm['files'])} DEM files: " + ", ".join(Path(f).name for f in dm["files"]))
     for c in ix.get("datum_checks", []):
         lines.append(f"check      {c['message']}")
     return "\n".join(lines)
@@ -83,7 +95,7 @@ def describe(ix: dict, root) -> str:
 
 def _cmd_info(a) -> int:
     p = Path(a.path)
-    if p.suffix.lower() in (".tif", ".tiff"):
+    if p.suffix.lower() in (".tif", ".tiff", ".vrt"):
         from ..geo.dem import dem_info
 
         info = dem_info(p)

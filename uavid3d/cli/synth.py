@@ -52,6 +52,8 @@ def register(subparsers) -> None:
         "pinhole. With --size 540x1024 this gives the 4K (4096x2160) aspect",
     )
     p.add_argument("--video", action="store_true", help="also write sequences/<seq>/<seq>.mp4")
+    p.add_argument("--srt", action="store_true",
+                   help="also write flightlog/<seq>.SRT (the flight as DJI per-frame telemetry)")  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -65,7 +67,8 @@ def main(args) -> int:
     tm: dict = {}
     out = generate(args.preset, args.out, seed=args.seed, frames=args.frames, size=args.size,
                    preview=args.preview, distortion=True if args.lens_distortion else None,
-                   video=args.video, progress=not args.no_progress, timings=tm)  # fmt: skip
+                   video=args.video, progress=not args.no_progress, timings=tm,
+                   srt=args.srt)  # fmt: skip
     parts = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in tm.items() if k != "total_s")
     print(f"synth {args.preset} (seed {args.seed}) -> {out} in {tm['total_s']:.1f} s ({parts})")
     return 0

@@ -44,7 +44,10 @@ def normalize_datum(name) -> str:
         if u.startswith(k):  # "EGM2008HEIGHT", "DHHN2016HEIGHT"
             return k
     if u.startswith("EPSG:"):
-        code = int(u[5:])
+        try:
+            code = int(u[5:])
+        except ValueError:
+            raise InputError(f"vertical datum {s!r}: 'EPSG:' must be followed by a number") from None
         for k, v in _VERTICAL_EPSG.items():
             if v == code:
                 return k
@@ -64,9 +67,14 @@ def product_vertical_datum(path) -> str | None:
     import rasterio
     from pyproj import CRS
 
-    with rasterio.open(path) as ds:
-        tags = {k.lower(): v for k, v in {**ds.tags(1), **ds.tags()}.items()}
-        crs = CRS.from_user_input(ds.crs.to_wkt()) if ds.crs else None
+    try:
+        with rasterio.open(path) as ds:
+            tags = {k.lower(): v for k, v in {**ds.tags(1), **ds.tags()}.items()}
+            crs = CRS.from_user_input(ds.crs.to_wkt()) if ds.crs else None
+    except (rasterio.errors.RasterioError, OSError) as e:
+        raise InputError(f"{path}: not a readable raster ({e})") from None
+    except Exception as e:  # pyproj CRSError: a CRS pyproj cannot use
+        raise InputError(f"{path}: the raster's CRS cannot be used ({type(e).__name__}: {e})") from None
     if crs is not None and crs.is_compound:
         for sub in crs.sub_crs_list:
             if sub.is_vertical:
@@ -234,8 +242,9 @@ def check_datum(surface, ref_xyz, *, tol_m: float = 10.0, source: str = "lidar",
     d = d[np.isfinite(d)]
     if len(d) < min_points:
         return DatumCheck(source, len(d), float("nan"), float("nan"), tol_m, False,
-                          f"datum check against {source}: only {len(d)} reference points "
-                          f"inside the DEM, cannot check")  # fmt: skip
+                          f"datum check against {source}: only {len(d)} of {len(ref)} reference "
+                          f"points inside the DEM (at least {min_points} needed): the vertical "
+                          f"datum is NOT checked")  # fmt: skip
     med = float(np.median(d))
     mad = float(1.4826 * np.median(np.abs(d - med)))
     ok = abs(med) <= tol_m

@@ -12,14 +12,106 @@ import numpy as np
 from ..errors import InputError
 from .crs import WorldFrame, transformer
 
-__all__ = ["GROUND", "lidar_crs", "lidar_bounds", "read_lidar", "read_lidar_ground"]
+__all__ = ["GROUND", "LIDAR_EXTENSIONS", "lidar_files", "lidar_crs", "check_lidar_file", "tiles_crs",
+           "vertical_datum_of", "lidar_bounds", "read_lidar", "read_lidar_ground"]  # fmt: skip
+LIDAR_EXTENSIONS = (".las", ".laz")
 
 # ``classes=GROUND``: ASPRS class 2, or every point of a chunk where none is classified ground.
 GROUND = "ground"
 
 
 def _paths(paths) -> list:
-    return [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+    return lidar_files(paths)
+
+
+def lidar_files(paths) -> list[Path]:
+    """LAS/LAZ files of a path, a folder (its ``*.las`` / ``*.laz``, as states publish their
+    tiles) or a list of them, in order; a missing path is kept (the reader names it)."""
+    items = [paths] if isinstance(paths, (str, os.PathLike)) else list(paths)
+    out: list[Path] = []
+    for it in items:
+        p = Path(it)
+        if p.is_dir():
+            found = sorted(q for q in p.iterdir() if q.suffix.lower() in LIDAR_EXTENSIONS and q.is_file())
+            if not found:
+                raise InputError(f"{p}: no LAS/LAZ files in the folder")
+            out += found
+        else:
+            out.append(p)
+    return out
+
+
+def check_lidar_file(path) -> None:
+    """Open a LAS/LAZ file enough to find truncation before any work: the header, the point
+    count against the file size (LAS) and the last compressed chunk (LAZ, decompressed).
+    :class:`InputError` naming the file and the problem."""
+    import laspy
+
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: LiDAR file not found" + (" (a folder)" if path.is_dir() else ""))
+    try:
+        with laspy.open(str(path)) as f:
+            h = f.header
+            n = int(h.point_count)
+            if not h.are_points_compressed:
+                need = int(h.offset_to_point_data) + n * int(h.point_format.size)
+                size = path.stat().st_size
+                if size < need:
+                    raise InputError(f"{path}: truncated LAS file: {size} bytes, the header's {n} "
+                                     f"points need {need}")  # fmt: skip
+            elif n:
+                f.seek(n - 1)
+                if len(f.read_points(1)) != 1:
+                    raise InputError(f"{path}: truncated LAZ file: the last point cannot be read")
+    except InputError:
+        raise
+    except Exception as e:  # laspy, lazrs (a RuntimeError), OSError
+        raise InputError(f"{path}: not a readable LAS/LAZ file, or truncated ({type(e).__name__}: {e})") from None
+
+
+def tiles_crs(paths, declared=None, *, where: str = "georef.lidar.crs", problems: list | None = None):
+    """The one CRS of a set of LiDAR tiles: ``declared`` (anything pyproj reads) when given,
+    else the tiles' own (their header VLRs). A tile whose CRS disagrees with the others (or
+    with ``declared``) is an :class:`InputError` naming it (with ``problems``, each is added to
+    that list instead); None when no tile has one and nothing is declared."""
+    from .crs import parse_crs, same_crs
+
+    want = parse_crs(str(declared), where) if declared is not None else None
+    first = first_path = None
+    for p in _paths(paths):
+        try:
+            crs = lidar_crs(p)
+            ref = want if want is not None else first
+            if crs is not None and ref is not None and not (same_crs(crs, ref) and _same_vertical(crs, ref)):
+                other = where if want is not None else f"the first tile ({first_path.name})"
+                raise InputError(f"{p}: LAS CRS is {crs.name}, {other} says {ref.name}")
+        except InputError as e:
+            if problems is None:
+                raise
+            problems.append(str(e))
+            continue
+        if first is None and crs is not None:
+            first, first_path = crs, p
+    return want if want is not None else first
+
+
+def _same_vertical(a, b) -> bool:
+    va, vb = vertical_datum_of(a), vertical_datum_of(b)
+    return va is None or vb is None or va == vb
+
+
+def vertical_datum_of(crs) -> str | None:
+    """The vertical datum of a compound CRS (``ETRS89 / UTM 32N + DHHN2016 height`` ->
+    ``DHHN2016``), None for a horizontal one."""
+    from .datums import normalize_datum
+
+    if crs is None or not getattr(crs, "is_compound", False):
+        return None
+    for sub in crs.sub_crs_list:
+        if sub.is_vertical:
+            return normalize_datum(sub.name.replace(" height", ""))
+    return None
 
 
 def lidar_crs(path: str | Path):
@@ -33,8 +125,8 @@ def lidar_crs(path: str | Path):
     try:
         with laspy.open(str(path)) as f:
             return _header_crs(f.header)
-    except (laspy.errors.LaspyException, OSError, ValueError) as e:
-        raise InputError(f"{path}: not a readable LAS/LAZ file ({e})") from None
+    except Exception as e:  # laspy, lazrs (a RuntimeError), OSError
+        raise InputError(f"{path}: not a readable LAS/LAZ file ({type(e).__name__}: {e})") from None
 
 
 def _header_crs(header):
@@ -44,15 +136,26 @@ def _header_crs(header):
         return None
 
 
-def lidar_bounds(paths) -> tuple[np.ndarray, np.ndarray]:
-    """(min xyz, max xyz) over the headers of LAS/LAZ files, in their own CRS."""
+def lidar_bounds(paths, *, to_crs=None, las_crs=None) -> tuple[np.ndarray, np.ndarray]:
+    """(min xyz, max xyz) over the headers of LAS/LAZ files, in their own CRS, or with
+    ``to_crs`` the box of their corners reprojected (from ``las_crs`` or the headers' CRS)."""
     import laspy
 
     mins, maxs = [], []
     for p in _paths(paths):
-        with laspy.open(str(p)) as f:
-            mins.append(f.header.mins)
-            maxs.append(f.header.maxs)
+        try:
+            with laspy.open(str(p)) as f:
+                lo, hi = np.asarray(f.header.mins, np.float64), np.asarray(f.header.maxs, np.float64)
+                t = None if to_crs is None else _to_world(p, f.header, las_crs, to_crs)
+        except InputError:
+            raise
+        except Exception as e:  # laspy, lazrs, OSError
+            raise InputError(f"{p}: not a readable LAS/LAZ file ({type(e).__name__}: {e})") from None
+        if t is not None:
+            x, y = t.transform(np.array([lo[0], hi[0], lo[0], hi[0]]), np.array([lo[1], lo[1], hi[1], hi[1]]))
+            lo[:2], hi[:2] = (np.min(x), np.min(y)), (np.max(x), np.max(y))
+        mins.append(lo)
+        maxs.append(hi)
     return np.min(mins, axis=0), np.max(maxs, axis=0)
 
 
@@ -86,8 +189,8 @@ def read_lidar(paths, *, shift=(0.0, 0.0, 0.0), bbox=None, classes=None, height_
                     cls.append(c)
         except InputError:
             raise
-        except (laspy.errors.LaspyException, OSError, ValueError) as e:
-            raise InputError(f"{p}: not a readable LAS/LAZ file ({e})") from None
+        except Exception as e:  # laspy, lazrs (a RuntimeError on a truncated LAZ), OSError
+            raise InputError(f"{p}: not a readable LAS/LAZ file ({type(e).__name__}: {e})") from None
     if not pts:
         return np.zeros((0, 3)), np.zeros(0, np.uint8)
     xyz, c = np.concatenate(pts), np.concatenate(cls)
@@ -98,10 +201,24 @@ def read_lidar(paths, *, shift=(0.0, 0.0, 0.0), bbox=None, classes=None, height_
 
 
 def _to_world(p, header, las_crs, to_crs):
+    """The horizontal transformer from the file's CRS (``las_crs`` or its header's; the
+    horizontal part of a compound one) to ``to_crs``; None when they are the same."""
+    from pyproj import CRS
+
+    from .crs import same_crs
+
     crs = las_crs or _header_crs(header)
     if crs is None:
         raise InputError(f"{p}: LAS file has no CRS; pass its CRS")
-    return transformer(crs.to_wkt() if hasattr(crs, "to_wkt") else str(crs), to_crs)
+    crs = crs if isinstance(crs, CRS) else CRS.from_user_input(str(crs))
+    if same_crs(crs, to_crs):
+        return None
+    horizontal = crs.sub_crs_list[0] if crs.is_compound else crs
+    try:
+        t = transformer(horizontal.to_wkt(), to_crs)
+    except Exception as e:  # pyproj ProjError / CRSError
+        raise InputError(f"{p}: no transformation from {horizontal.name} to {to_crs} ({e})") from None
+    return t
 
 
 def _outside(header, shift, bbox) -> bool:

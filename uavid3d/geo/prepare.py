@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import logging
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,18 +29,23 @@ from .datums import (
     check_datum,
     is_ellipsoidal,
     normalize_datum,
-    product_vertical_datum,
     resolve_vertical_shift,
 )
-from .dem import dem_surface, read_dem
+from .dem import dem_files, dem_surface, dem_vertical_datum, read_dem
 from .densify import densify, grid_triangles
-from .flightlog import read_flight_log
-from .lidar import read_lidar_ground
+from .flightlog import is_srt, read_flight_log
+from .lidar import check_lidar_file, lidar_files, read_lidar_ground
 from .tiles import FORMAT_VERSION, TileStore
 
 __all__ = ["PrepareConfig", "prepare", "prepare_scene", "prepare_for_scene", "scene_bounds",
+           "scene_view_xy", "check_coverage",
            "scene_gdem_source", "scene_reference", "stated_vertical_offset",
            "apply_stated_offset"]  # fmt: skip
+
+log = logging.getLogger(__name__)
+# PrepareConfig fields that decide only whether inputs are accepted, not the tiles: left out of
+# the fingerprint (the cache key of a prepared store).
+_CHECK_ONLY = ("datum_min_points", "max_uncovered")
 
 # The libraries whose versions a tile index records.
 VERSION_DISTS = ("uavid3d", "rasterio", "pyproj", "numpy")
@@ -53,6 +59,8 @@ class PrepareConfig:
     area: str = "surface"
     margin_m: float = 600.0
     datum_tol_m: float = 10.0
+    datum_min_points: int = 3  # fewer reference points inside the DEM: the datum is not checked
+    max_uncovered: float = 0.02  # largest share of the cameras' view outside the DEM
     dem_datum: str | None = None
     vertical_offset_m: float | None = None
     geoid_grid: str | None = None
@@ -60,14 +68,19 @@ class PrepareConfig:
 
 
 def prepare(dem_path, out, *, frame: WorldFrame, bounds_world, config: PrepareConfig | None = None,
-            reference: tuple[str, np.ndarray] | None = None, overwrite: bool = False) -> TileStore:  # fmt: skip
-    """DEM GeoTIFF -> tile store at ``out`` for the world frame ``frame``.
+            reference: tuple[str, np.ndarray] | None = None, overwrite: bool = False,
+            view=None) -> TileStore:  # fmt: skip
+    """DEM raster(s) -> tile store at ``out`` for the world frame ``frame``. ``dem_path``: a
+    GeoTIFF, a GDAL VRT, a folder of them or a list (mosaicked on their common grid).
 
     Args:
         bounds_world: (xmin, ymin, xmax, ymax) area of interest in world coordinates.
         reference: optional (source name, (N, 3) world ground points) for the datum check; a
             mismatch raises :class:`InputError` (never passed through).
         overwrite: rebuild even when ``out`` holds a store made with the same inputs.
+        view: (N, 2) world xy the cameras see (:func:`scene_view_xy`); more than
+            ``config.max_uncovered`` of them outside the DEM is an :class:`InputError` naming
+            the uncovered part (:func:`check_coverage`).
     """
     cfg = config or PrepareConfig()
     out = Path(out)
@@ -83,30 +96,37 @@ def prepare(dem_path, out, *, frame: WorldFrame, bounds_world, config: PrepareCo
     proj_bounds = (b[0] + frame.shift[0], b[1] + frame.shift[1], b[2] + frame.shift[0],
                    b[3] + frame.shift[1])  # fmt: skip
     dem = read_dem(dem_path, bounds=proj_bounds, bounds_crs=frame.crs)
+    where = dem.path
     dem_datum = cfg.dem_datum or dem.vertical_datum
     if dem_datum is None:
-        raise InputError(f"{dem_path}: the DEM does not declare its vertical datum; pass "
+        raise InputError(f"{where}: the DEM does not declare its vertical datum; pass "
                          f"--dem-datum (TanDEM-X: ellipsoidal, Copernicus GLO-30: EGM2008)")  # fmt: skip
     vs = resolve_vertical_shift(dem_datum, frame.datum, offset_m=cfg.vertical_offset_m,
                                 geoid_grid=cfg.geoid_grid)  # fmt: skip
     surf = dem_surface(dem, frame, vs)
     valid = np.isfinite(surf.z)
     if not valid.any():
-        raise InputError(f"{dem_path}: only nodata inside the area of interest")
+        raise InputError(f"{where}: only nodata inside the area of interest")
+    if view is not None:
+        check_coverage(surf, view, b, where=where, max_uncovered=cfg.max_uncovered)
     checks = []
     if reference is not None:
-        chk = check_datum(surf, reference[1], tol_m=cfg.datum_tol_m, source=reference[0])
+        chk = check_datum(surf, reference[1], tol_m=cfg.datum_tol_m, source=reference[0],
+                          min_points=cfg.datum_min_points)  # fmt: skip
         checks.append(chk.record())
-        if not chk.ok and chk.n >= 3:
-            raise InputError(f"{dem_path}: {chk.message}")
+        if not chk.ok and chk.n >= cfg.datum_min_points:
+            raise InputError(f"{where}: {chk.message}")
+        if not chk.ok:
+            log.warning("%s: %s", where, chk.message)
     nodes = np.stack([surf.x, surf.y, surf.z], -1).reshape(-1, 3)
     tris = grid_triangles(valid)
     pts = densify(nodes, tris, cfg.density, seed=cfg.seed, area=cfg.area)
     meta = {"fingerprint": fingerprint,
-            "dem": {"path": str(Path(dem_path).resolve()), "sha256": sha256_file(dem_path),
-                    "crs_wkt": dem.crs_wkt, "window": list(dem.window), "nodata": dem.nodata,
-                    "vertical_datum": normalize_datum(dem_datum),
-                    "n_nodes": int(valid.sum()), "n_nodata": int((~valid).sum())},
+            "dem": {**_dem_record(dem_path, dem), "crs_wkt": dem.crs_wkt, "window": list(dem.window),
+                    "nodata": dem.nodata, "vertical_datum": normalize_datum(dem_datum),
+                    "n_nodes": int(valid.sum()), "n_nodata": int((~valid).sum()),
+                    "n_known_nodata": dem.n_known_nodata, "n_implausible": dem.n_implausible,
+                    "raster_type": dem.raster_type},
             "vertical": vs.record(), "datum_checks": checks,
             "densify": {"density_pts_m2": cfg.density, "seed": cfg.seed, "area": cfg.area,
                         "triangulation": "grid-index", "n_triangles": int(len(tris)),
@@ -115,9 +135,27 @@ def prepare(dem_path, out, *, frame: WorldFrame, bounds_world, config: PrepareCo
     return TileStore.write(out, pts, frame=frame, tile_size=cfg.tile_size, surface=surf, meta=meta)
 
 
+def _dem_digest(dem_path):
+    """sha256 of the DEM: one GeoTIFF's (as before there were mosaics), else [name, sha256] of
+    every file GDAL reads (a VRT and its tiles, the files of a folder)."""
+    files = dem_files(dem_path)
+    if len(files) == 1 and files[0].suffix.lower() != ".vrt":
+        return sha256_file(files[0])
+    srcs = read_dem(files, bounds=None).sources if any(f.suffix.lower() == ".vrt" for f in files) \
+        else [str(f.resolve()) for f in files]  # fmt: skip
+    return [[Path(f).name, sha256_file(f)] for f in srcs]
+
+
+def _dem_record(dem_path, dem) -> dict:
+    files = dem_files(dem_path)
+    if len(files) == 1 and files[0].suffix.lower() != ".vrt":
+        return {"path": str(files[0].resolve()), "sha256": sha256_file(files[0])}
+    return {"path": dem.path, "files": [str(f.resolve()) for f in files], "sha256": _dem_digest(dem_path)}
+
+
 def _fingerprint(dem_path, frame, bounds, cfg) -> str:
-    d = {"dem": sha256_file(dem_path), "frame": asdict(frame), "bounds": [float(v) for v in bounds],
-         "cfg": {k: v for k, v in asdict(cfg).items()}, "v": FORMAT_VERSION}  # fmt: skip
+    d = {"dem": _dem_digest(dem_path), "frame": asdict(frame), "bounds": [float(v) for v in bounds],
+         "cfg": {k: v for k, v in asdict(cfg).items() if k not in _CHECK_ONLY}, "v": FORMAT_VERSION}  # fmt: skip
     if cfg.geoid_grid:
         d["grid"] = sha256_file(cfg.geoid_grid)
     return hashlib.sha256(json.dumps(d, sort_keys=True, default=str).encode()).hexdigest()[:16]
@@ -129,6 +167,65 @@ def scene_bounds(scene, margin_m: float) -> tuple[float, float, float, float]:
         raise InputError(f"{scene.dir}: scene has no frames; give --bounds")
     return (C[:, 0].min() - margin_m, C[:, 1].min() - margin_m, C[:, 0].max() + margin_m,
             C[:, 1].max() + margin_m)  # fmt: skip
+
+
+def scene_view_xy(scene, *, grid: int = 5) -> np.ndarray:
+    """World xy of what the scene's cameras see: per frame the rays through ``grid`` x ``grid``
+    pixels, cut at the ground below the camera (camera z - ``agl_m``) and at the far end of the
+    scene's depth range, plus the camera centres. (N, 2)."""
+    far = float(scene.meta.depth_range[1])
+    out = []
+    for f in scene.frames:
+        cam, T = f.camera, np.asarray(f.cam_from_world, np.float64)
+        C = camera_center(T)
+        uu, vv = np.meshgrid((np.arange(grid) + 0.5) / grid * cam.width,
+                             (np.arange(grid) + 0.5) / grid * cam.height)  # fmt: skip
+        d = np.stack([(uu.ravel() - cam.cx) / cam.fx, (vv.ravel() - cam.cy) / cam.fy,
+                      np.ones(grid * grid)], -1) @ T[:3, :3]  # world rays, unit z-depth  # fmt: skip
+        s = np.full(len(d), far)
+        if np.isfinite(f.agl_m):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                hit = -float(f.agl_m) / d[:, 2]
+            s = np.where((d[:, 2] < 0) & (hit > 0), np.minimum(hit, far), far)
+        out += [C[None, :2], (C + s[:, None] * d)[:, :2]]
+    return np.concatenate(out) if out else np.zeros((0, 2))
+
+
+_SIDES = ("north", "north-east", "east", "south-east", "south", "south-west", "west", "north-west")
+
+
+def check_coverage(surface, view_xy, bounds_world, *, where: str, max_uncovered: float = 0.02) -> float:
+    """The share of the view points (inside ``bounds_world``) outside the DEM's extent; more than
+    ``max_uncovered`` is an :class:`InputError` naming the uncovered part (its world and lon/lat
+    box and where in the view it lies). View points in the DEM's holes are logged (a warning
+    with their share): the holes stay holes."""
+    v = np.asarray(view_xy, np.float64).reshape(-1, 2)
+    b = bounds_world
+    v = v[(v[:, 0] >= b[0]) & (v[:, 0] <= b[2]) & (v[:, 1] >= b[1]) & (v[:, 1] <= b[3])]
+    if not len(v):
+        return 0.0
+    r, c = surface._rc(v[:, 0], v[:, 1])
+    H, W = surface.z.shape
+    out = (r < 0) | (c < 0) | (r > H - 1) | (c > W - 1) | ~np.isfinite(r)
+    holes = ~out & ~np.isfinite(surface.height(v[:, 0], v[:, 1]))
+    if holes.mean() > max_uncovered:
+        log.warning("%s: %.0f%% of the cameras' view area falls in DEM holes (nodata); no ground "
+                    "there", where, 100 * holes.mean())  # fmt: skip
+    frac = float(out.mean())
+    if frac <= max_uncovered:
+        return frac
+    u = v[out]
+    lo, hi = u.min(0), u.max(0)
+    d = u.mean(0) - v.mean(0)
+    span = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1.0)
+    side = "the whole view" if np.hypot(*d) < 0.1 * span else \
+        f"the {_SIDES[int(np.round(np.degrees(np.arctan2(d[0], d[1])) / 45)) % 8]} of the view"  # fmt: skip
+    fr = surface.frame
+    lon, lat = transformer(fr.crs, "EPSG:4326").transform(np.array([lo[0], hi[0]]) + fr.shift[0],
+                                                          np.array([lo[1], hi[1]]) + fr.shift[1])  # fmt: skip
+    raise InputError(f"{where}: the DEM does not cover {frac:.0%} of the cameras' view area: nothing "
+                     f"over world x {lo[0]:.0f}..{hi[0]:.0f} m, y {lo[1]:.0f}..{hi[1]:.0f} m (lon "
+                     f"{min(lon):.5f}..{max(lon):.5f}, lat {min(lat):.5f}..{max(lat):.5f}), {side}")  # fmt: skip
 
 
 def scene_gdem_source(scene) -> dict:
@@ -153,16 +250,17 @@ def scene_gdem_source(scene) -> dict:
     if "files" in g and "path" not in g:
         files = g.pop("files")
         files = [files] if isinstance(files, str) else list(files)
-        if len(files) != 1:
-            raise InputError(f"{scene.dir / 'scene.json'}: {len(files)} GDEM files; mosaic them "
-                             f"first (gdalbuildvrt) and name the .vrt")  # fmt: skip
-        g["path"] = files[0]
+        if not files:
+            raise InputError(f"{scene.dir / 'scene.json'}: sources.gdem.files is empty")
+        g["path"] = files[0] if len(files) == 1 else files  # several: mosaicked by read_dem
     for k in ("path", "tiles", "geoid_grid"):
-        if g.get(k):
+        if isinstance(g.get(k), list):
+            g[k] = [str(Path(v) if Path(v).is_absolute() else (scene.dir / v).resolve()) for v in g[k]]
+        elif g.get(k):
             p = Path(g[k])
             g[k] = str(p if p.is_absolute() else (scene.dir / p).resolve())
     path = g.get("path")
-    if path and (Path(path).is_dir() or path.endswith(".json")):
+    if isinstance(path, str) and (Path(path).is_dir() or path.endswith(".json")):
         g["tiles"] = g.pop("path")
     if g.get("vertical_offset_m") is None and g.get("vertical_datum"):
         off, note = stated_vertical_offset(scene, g["vertical_datum"])
@@ -224,7 +322,7 @@ def scene_reference(scene, frame: WorldFrame) -> tuple[str, np.ndarray] | None:
         ref = []
         for rel in files:
             p = Path(rel) if Path(rel).is_absolute() else scene.dir / rel
-            if not p.exists():
+            if not p.exists() or is_srt(p):  # a video's telemetry starts in the air: no take-off
                 continue
             log = read_flight_log(p)
             if "alt" not in log or not bool(log["geographic"]):
@@ -268,7 +366,7 @@ def prepare_scene(scene, *, cache_dir=None, config: PrepareConfig | None = None,
         base = Path(cache_dir) if cache_dir else _default_cache()
         out = base / f"{scene.scene_id}-{_fingerprint(g['path'], frame, bounds, cfg)}"
     return prepare(g["path"], out, frame=frame, bounds_world=bounds, config=cfg,
-                   reference=reference)  # fmt: skip
+                   reference=reference, view=scene_view_xy(scene))  # fmt: skip
 
 
 def _default_cache() -> Path:
@@ -282,7 +380,7 @@ def apply_stated_offset(scene, config: PrepareConfig, dem_path) -> str | None:
     so; None when nothing was applied."""
     if config.vertical_offset_m is not None or config.geoid_grid is not None:
         return None
-    dem_datum = config.dem_datum or product_vertical_datum(dem_path)
+    dem_datum = config.dem_datum or dem_vertical_datum(dem_path)
     off, note = stated_vertical_offset(scene, dem_datum)
     if off is None:
         return None
@@ -299,7 +397,10 @@ def prepare_for_scene(dem_path, scene, config: PrepareConfig, *, out=None, bound
     ``SCENE_DIR/../gdem_tiles/<scene>``."""
     frame = WorldFrame.from_meta(scene.meta)
     bounds = tuple(bounds) if bounds else scene_bounds(scene, config.margin_m)
+    if lidar:
+        for p in lidar_files(lidar):
+            check_lidar_file(p)
     ref = ("lidar", read_lidar_ground(lidar, frame)) if lidar else scene_reference(scene, frame)
     out = Path(out) if out else scene.dir.parent / "gdem_tiles" / scene.scene_id
     return prepare(dem_path, out, frame=frame, bounds_world=bounds, config=config, reference=ref,
-                   overwrite=overwrite)  # fmt: skip
+                   overwrite=overwrite, view=scene_view_xy(scene))  # fmt: skip

@@ -56,6 +56,7 @@ def generate(
     video: bool = False,
     progress: bool = True,
     timings: dict | None = None,
+    srt: bool = False,
 ) -> Path:
     """Write the synthetic world of ``preset`` to ``out`` and return ``out``.
 
@@ -72,6 +73,7 @@ def generate(
         video: also write ``sequences/<seq>/<seq>.mp4`` (MPEG-4 part 2, at the sequence fps).
         progress: tqdm progress bar on stderr.
         timings: if a dict is given, stage durations (s) are stored in it.
+        srt: also write ``flightlog/<seq>.SRT``, the flight as DJI's per-frame video telemetry.
     """
     t_start = time.perf_counter()
     tm = timings if timings is not None else {}
@@ -98,7 +100,7 @@ def generate(
     preview_frame = _render_frames(run, renderer, writers, video, preview, progress)
     tm["frames_s"] = time.perf_counter() - t0
 
-    _write_records(run, writers, areas_used)
+    _write_records(run, writers, areas_used, srt=srt)
     info = _world_info(run, gd, gdem_rel, lidar_files, scans)
     atomic_write_json(out / "world.json", _jsonable(info))
     if preview and preview_frame is not None:
@@ -269,15 +271,18 @@ def _render_frames(run: _Run, renderer, writers: dict, video: bool, preview: boo
     return preview_frame
 
 
-def _write_records(run: _Run, writers: dict, areas_used: list[str]) -> None:
+def _write_records(run: _Run, writers: dict, areas_used: list[str], *, srt: bool = False) -> None:
     """GCPs, flight logs, the predictions' model cards, the GT scenes and their index."""
     p, world, out = run.p, run.world, run.out
     obs = sensors.gcp_observations(world, run.frames, run.cam, p.camera.distortion)
     sensors.write_gcp_list(world, obs, out / "gcp_list.txt")
     for s in p.sequences:
-        sensors.write_flight_log(
-            sensors.flight_log(world, s, run.trajs[s.name]), out / "flightlog" / f"{s.name}.csv"
-        )
+        rows = sensors.flight_log(world, s, run.trajs[s.name])
+        sensors.write_flight_log(rows, out / "flightlog" / f"{s.name}.csv")
+        if srt:
+            from .srt import write_srt
+
+            write_srt(rows, out / "flightlog" / f"{s.name}.SRT", float(s.fps))
     for m in p.predictions:
         atomic_write_json(out / "predictions" / m / "model.json", model_card(MODELS[m]))
     for w in writers.values():

@@ -1,0 +1,181 @@
+"""One error contract everywhere (issue 15): every command, on a table of bad inputs, exits 2 with
+one line naming the file and the problem (``uavid3d CMD: error: FILE: ...``), or 1 where the
+work failed, and never prints a traceback. The commands run in-process through
+``uavid3d.cli.main``, so an exception that escapes fails the test with its own traceback."""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+import yaml
+from test_build_support import TINY_RECIPE
+from test_dem_inputs import ARC, LAT0, LON0, frame_ell, make_scene, posts, write_point_tif
+from test_gdem import write_tif
+
+from uavid3d.cli import main
+
+
+@pytest.fixture(scope="module")
+def bad(tmp_path_factory, tiny_world):
+    """Bad files next to a good scene, DEM, recipe and dataset."""
+    d = tmp_path_factory.mktemp("bad")
+    z, tr = posts(LON0, LAT0 + 60 * ARC, 60, 80)
+    good = write_point_tif(d / "good.tif", z, tr)
+    (d / "empty.tif").write_bytes(b"")
+    (d / "dir.tif").mkdir()
+    data = good.read_bytes()
+    (d / "trunc.tif").write_bytes(data[: len(data) // 2])  # GDAL wrote the directory last
+    _cut_tif(d / "cut.tif", z, tr)
+    write_tif(d / "nocrs.tif", z, tr, crs=None, tags={"VERTICAL_DATUM": "ellipsoidal"})
+    (d / "tiles.vrt").write_text(_vrt_missing(d))
+    (d / "notlas.laz").write_text("x,y,z\n1,2,3\n")
+    (d / "afile").write_text("not a folder\n")
+    scene = make_scene(d / "ds", frame_ell())
+    _truncated_laz(d / "trunc.laz")
+    _recipes(d, tiny_world)
+    _evaluation(d, tiny_world)
+    return {"d": d, "scene": scene, "world": tiny_world}
+
+
+def _cut_tif(path: Path, z, tr) -> None:
+    """A GeoTIFF whose directory is intact but whose last strips are cut off."""
+    import rasterio
+
+    with rasterio.open(path, "w", driver="GTiff", height=z.shape[0], width=z.shape[1], count=1, dtype="float32",
+                       crs="EPSG:4326", transform=tr, nodata=-32767.0) as ds:  # fmt: skip
+        ds.write(z.astype(np.float32), 1)
+    data = path.read_bytes()  # no tags added afterwards: the directory is at the start
+    path.write_bytes(data[:-2000])
+
+
+def _vrt_missing(d: Path) -> str:
+    return (f'<VRTDataset rasterXSize="10" rasterYSize="10"><SRS>EPSG:4326</SRS>'
+            f"<GeoTransform>7.0, 0.0004, 0.0, 52.01, 0.0, -0.0003</GeoTransform>"
+            f'<VRTRasterBand dataType="Float32" band="1"><SimpleSource><SourceFilename relativeToVRT="0">'
+            f'{d / "gone.tif"}</SourceFilename><SourceBand>1</SourceBand></SimpleSource></VRTRasterBand>'
+            "</VRTDataset>")  # fmt: skip
+
+
+def _truncated_laz(path: Path) -> None:
+    las = laspy.LasData(laspy.LasHeader(point_format=6, version="1.4"))
+    las.x = np.linspace(0, 100, 60000)
+    las.y = las.x
+    las.z = las.x
+    buf = io.BytesIO()
+    las.write(buf, do_compress=True)
+    path.write_bytes(buf.getvalue()[:-400])
+
+
+def _recipes(d: Path, world: Path) -> None:
+    base = yaml.safe_load(TINY_RECIPE.read_text())
+    base["scenes"] = base["scenes"][:1]
+
+    def write(name, **change):
+        r = json.loads(json.dumps(base))
+        for dotted, v in change.items():
+            node = r
+            *head, last = dotted.split(".")
+            for k in head:
+                node = node[k]
+            node[last] = v
+        (d / name).write_text(yaml.safe_dump(r))
+
+    write("typo_flightlog.yaml", **{"georef.flightlog.files": "flightlog/{sequnce}.csv"})
+    write("typo_masks.yaml", masks="masks/{seqence}")
+    inputs = d / "inputs"
+    shutil.copytree(world, inputs, ignore=shutil.ignore_patterns("gt", "predictions"))
+    shutil.copy(d / "trunc.laz", inputs / "lidar" / "zz_trunc.laz")
+    write("trunc_lidar.yaml", **{"georef.lidar.files": ["lidar"]})
+    write("ok.yaml")
+
+
+def _evaluation(d: Path, world: Path) -> None:
+    pred = d / "pred"
+    pred.mkdir()
+    (pred / "model.json").write_text(json.dumps({"kind": "relative-disparity"}))
+    real = np.load(world / "predictions" / "da-like" / "seq1_000000.npy")
+    with open(pred / "seq1_000000.npy", "wb") as f:  # a header asking for 74.5 GiB, then 1 KiB
+        np.lib.format.write_array_header_1_0(f, {"descr": "<f8", "fortran_order": False, "shape": (100000, 100000)})
+        f.write(b"\0" * 1024)
+    cpred = d / "cpred"
+    cpred.mkdir()
+    (cpred / "model.json").write_text(json.dumps({"kind": "relative-disparity"}))
+    np.save(cpred / "seq1_000000.npy", real.astype(np.complex64) * (1 + 1j))
+    lst = d / "listdata"
+    lst.mkdir()
+    (lst / "dataset.json").write_text(json.dumps(["tiny-a", "tiny-b"]))
+
+
+def cases(b):
+    d, sc, w = b["d"], str(b["scene"]), b["world"]
+
+    def prep(dem, *extra):
+        return ["gdem", "prepare", str(dem), "--scene", sc, "--out", str(d / "out"), "--density", "0.01", *extra]
+
+    ev = ["--methods", "reference-lsq", "--out", str(d / "ev"), "--quiet"]
+    return [
+        # (argv, exit code, text the error line holds)
+        (["gdem", "info", str(d / "empty.tif")], 2, "empty.tif: not a readable raster"),
+        (["gdem", "info", str(d / "trunc.tif")], 2, "trunc.tif: not a readable raster"),
+        (["gdem", "info", str(d / "cut.tif")], 2, "cut.tif: cannot read the DEM's heights"),
+        (["gdem", "info", str(d / "dir.tif")], 2, "dir.tif: is a folder"),
+        (["gdem", "info", str(d / "nocrs.tif")], 2, "nocrs.tif: the DEM has no CRS"),
+        (["gdem", "info", str(d / "missing.tif")], 2, "missing.tif: DEM not found"),
+        (["gdem", "info", str(d / "tiles.vrt")], 2, "gone.tif: No such file or directory"),
+        (prep(d / "empty.tif"), 2, "empty.tif: not a readable raster"),
+        (prep(d / "trunc.tif"), 2, "trunc.tif: not a readable raster"),
+        (prep(d / "cut.tif"), 2, "cut.tif: cannot read the DEM's heights"),
+        (prep(d / "dir.tif"), 2, "dir.tif: is a folder"),
+        (prep(d / "nocrs.tif"), 2, "nocrs.tif: the DEM has no CRS"),
+        (prep(d / "good.tif", "--dem-datum", "EPSG:abc"), 2, "vertical datum 'EPSG:abc'"),
+        (prep(d / "good.tif", "--lidar", str(d / "notlas.laz")), 2, "notlas.laz: not a readable LAS/LAZ"),
+        (prep(d / "good.tif", "--lidar", str(d / "trunc.laz")), 2, "trunc.laz: not a readable LAS/LAZ"),
+        (["gdem", "prepare", str(d / "good.tif"), "--scene", sc, "--out", str(d / "afile")], 2,
+         "afile: --out names an existing file"),
+        (["gdem", "prepare", str(d / "good.tif"), "--scene", str(d / "noscene")], 2, "noscene/MANIFEST.json: missing"),
+        (["recipes", "check", str(d / "typo_flightlog.yaml"), "--inputs", str(w)], 2,
+         "'georef.flightlog.files' may hold only '{sequence}' in braces"),
+        (["build", str(d / "typo_masks.yaml"), "--inputs", str(w), "--workdir", str(d / "wd")], 2,
+         "'masks' may hold only '{sequence}'"),
+        (["build", str(d / "trunc_lidar.yaml"), "--inputs", str(d / "inputs"), "--workdir", str(d / "wd")], 2,
+         "zz_trunc.laz: not a readable LAS/LAZ file, or truncated"),
+        (["build", str(d / "ok.yaml"), "--inputs", str(w), "--workdir", str(d / "afile")], 2,
+         "afile: --workdir names an existing file"),
+        (["build", str(d / "ok.yaml"), "--inputs", str(w), "--workdir", str(d / "afile" / "wd")], 2,
+         "afile/wd: cannot write the work folder"),
+        (["evaluate", "--data", str(w / "gt"), "--pred", str(d / "pred"), *ev], 2,
+         "seq1_000000.npy: the .npy header claims shape"),
+        (["evaluate", "--data", str(w / "gt"), "--pred", str(d / "cpred"), *ev], 2,
+         "seq1_000000.npy: prediction dtype is complex64; must be real numbers (float32), not complex"),
+        (["evaluate", "--data", str(d / "listdata"), "--pred", str(d / "pred"), *ev], 2,
+         "listdata/dataset.json: must be a JSON object"),
+    ]
+
+
+def test_every_command_on_bad_inputs_one_line_no_traceback(bad, capsys):
+    failures = []
+    for argv, code, text in cases(bad):
+        rc = main(argv)
+        out = capsys.readouterr()
+        lines = [ln for ln in out.err.splitlines() if ln.startswith("uavid3d ")]
+        ok = rc == code and len(lines) == 1 and text in lines[0] and "Traceback" not in out.err
+        ok = ok and lines[0].startswith(f"uavid3d {argv[0]}: {'error' if code == 2 else 'failed'}: ")
+        if not ok:
+            failures.append(f"{' '.join(argv[:2])} ... -> rc {rc}, stderr {out.err.strip()[-400:]!r}, wanted {text!r}")
+    assert not failures, "\n".join(failures)
+    # The truncated LAZ was found before any stage ran.
+    assert not (bad["d"] / "wd" / "build").exists()
+
+
+def test_recipes_check_lists_the_truncated_tile(bad, capsys):
+    d = bad["d"]
+    rc = main(["recipes", "check", str(d / "trunc_lidar.yaml"), "--inputs", str(d / "inputs")])
+    out = capsys.readouterr()
+    assert rc == 1 and "zz_trunc.laz: not a readable LAS/LAZ file, or truncated" in out.err
+    assert "1 problem(s)" in out.out and "Traceback" not in out.err

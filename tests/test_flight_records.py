@@ -1,0 +1,115 @@
+"""Flight records as drones write them (issue 15): DJI's per-frame ``.SRT`` video telemetry read
+as a flight log, synchronised to the sampled frames by ``FrameCnt``, its altitude datum stated
+in the recipe; the synthetic world writes it (``synth --srt``) without changing anything else.
+
+Truth: the synthetic world's GT camera poses, and the CSV flight log of the same flight."""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import numpy as np
+import pytest
+from test_build_support import TINY_RECIPE, generate_world
+
+from uavid3d.builder.recipe import RecipeError, load_recipe, parse_recipes
+from uavid3d.errors import InputError
+from uavid3d.geo.flightlog import read_dji_srt, read_flight_log
+
+
+@pytest.fixture(scope="module")
+def srt_world(tmp_path_factory):
+    return generate_world("tiny", tmp_path_factory.mktemp("srt") / "tiny", srt=True)
+
+
+def _digest(root):
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file() and p.suffix != ".SRT"}  # fmt: skip
+
+
+def test_synth_srt_is_the_csv_flight_at_dji_precision(srt_world, tiny_world):
+    assert _digest(srt_world) == _digest(tiny_world)  # --srt only adds the .SRT files
+    for seq in ("seq1", "seq2", "seq3"):
+        srt = read_flight_log(srt_world / "flightlog" / f"{seq}.SRT", complete=True)
+        csv = read_flight_log(srt_world / "flightlog" / f"{seq}.csv")
+        air = csv["image"] != ""  # the video starts in the air: no take-off record
+        assert np.array_equal(srt["frame"], [int(n[:6]) for n in csv["image"][air]])
+        assert np.allclose(srt["time"], csv["time"][air])
+        for k in ("lat", "lon"):
+            assert np.abs(srt[k] - csv[k][air]).max() <= 5e-7  # 6 decimals of a degree
+        assert np.abs(srt["alt"] - csv["alt"][air]).max() < 1e-9
+        assert np.abs(srt["rel_alt"] - csv["rel_alt"][air]).max() < 1e-9
+
+
+def test_older_dji_srt_spellings():
+    import tempfile
+    from pathlib import Path
+
+    text = ("1\n00:00:00,000 --> 00:00:01,000\nHOME(7.0100,52.2000) 2019.05.01 10:00:00\n"
+            "GPS(7.024001,52.210296,127.75M) BAROMETER:45.0M ISO:100\n\n"
+            "2\n00:00:01,000 --> 00:00:02,000\nHOME(7.0100,52.2000) 2019.05.01 10:00:01\n"
+            "GPS(7.024101,52.210396,128.00M) BAROMETER:45.2M ISO:100\n\n"
+            "3\r\n00:00:02,000 --> 00:00:02,033\r\n<font size=\"36\">FrameCnt : 61, DiffTime : 33ms\r\n"
+            "[latitude : 52.2104] [longtitude : 7.0242] [altitude: 128.50] </font>\r\n")  # fmt: skip
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "DJI_0001.SRT"
+        p.write_text(text)
+        log = read_dji_srt(p, complete=True)
+        assert np.allclose(log["lon"], [7.024001, 7.024101, 7.0242])
+        assert np.allclose(log["lat"], [52.210296, 52.210396, 52.2104])
+        assert np.allclose(log["alt"], [127.75, 128.0, 128.5])
+        assert np.allclose(log["rel_alt"][:2], [45.0, 45.2]) and np.isnan(log["rel_alt"][2])
+        assert np.allclose(log["time"], [0.0, 1.0, 2.0])
+        assert log["frame"][2] == 60 and np.isnan(log["frame"][0])  # GPS(...) records: by time
+        p.write_text("1\n00:00:00,000 --> 00:00:00,033\n[latitude: 52.2] [rel_alt: 3.0]\n")
+        with pytest.raises(InputError, match="DJI_0001.SRT: subtitle 1 has no longitude"):
+            read_dji_srt(p)
+
+
+def _recipe(world, flightlog: dict):
+    import yaml
+
+    data = yaml.safe_load(TINY_RECIPE.read_text())
+    data["georef"].pop("gcp")  # the flight record alone starts the alignment
+    data["georef"]["flightlog"] = flightlog
+    return [r for r in parse_recipes(data, path=TINY_RECIPE, inputs=world) if r.scene == "tiny-a"][0]
+
+
+def test_srt_altitude_datum_must_be_stated(srt_world):
+    with pytest.raises(RecipeError, match="'georef.flightlog.vertical_datum' must be stated for a DJI .SRT"):
+        _recipe(srt_world, {"files": "flightlog/{sequence}.SRT", "height_offset_m": -45.3})
+
+
+def test_srt_georeferences_the_build_as_well_as_the_csv(srt_world, tmp_path):
+    from uavid3d.builder.pipeline import run_build
+
+    stated = {"crs": "EPSG:4326", "vertical_datum": "ellipsoidal", "height_offset_m": -45.3}
+    csv = _recipe(srt_world, {"files": "flightlog/{sequence}.csv", **stated})
+    srt = _recipe(srt_world, {"files": "flightlog/{sequence}.SRT", **stated})
+    run_build(csv, tmp_path / "csv", until="georeg")
+    run_build(srt, tmp_path / "srt", until="georeg")
+    g_csv = _georeg(tmp_path / "csv")
+    g_srt = _georeg(tmp_path / "srt")
+    i_csv, i_srt = g_csv["init"], g_srt["init"]
+    assert i_srt["method"] == i_csv["method"] == "flightlog"
+    assert i_srt["frames"] == i_csv["frames"] >= 3  # every registered frame synchronised by FrameCnt
+    # The initial similarity from the SRT puts the reconstruction as close to the LiDAR as the
+    # CSV's does (the 6-decimal positions move it by centimetres, not metres).
+    d_csv, d_srt = i_csv["median_distance_to_lidar_m"], i_srt["median_distance_to_lidar_m"]
+    print(f"after the flight-record alignment: SfM -> LiDAR median {d_csv:.2f} m (CSV), {d_srt:.2f} m (SRT); "
+          f"scale {i_csv['scale']:.4f} vs {i_srt['scale']:.4f}")
+    assert abs(d_srt - d_csv) < 0.5 and d_srt < 5.0
+    assert abs(i_srt["scale"] / i_csv["scale"] - 1) < 0.02
+    assert abs(i_srt["median_dz_to_lidar_m"] - i_csv["median_dz_to_lidar_m"]) < 0.3
+
+
+def _georeg(wd, scene="tiny-a"):
+    import json
+
+    return json.loads((wd / "build" / scene / "georeg" / "georeg.json").read_text())
+
+
+def test_load_recipe_reads_the_shipped_tiny_recipe_unchanged():
+    r = load_recipe(TINY_RECIPE, scene="tiny-a")
+    assert dataclasses.asdict(r.georef.flightlog)["vertical_datum"] == "ellipsoidal"
