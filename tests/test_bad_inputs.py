@@ -5,6 +5,7 @@ work failed, and never prints a traceback. The commands run in-process through
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import shutil
@@ -179,3 +180,50 @@ def test_recipes_check_lists_the_truncated_tile(bad, capsys):
     out = capsys.readouterr()
     assert rc == 1 and "zz_trunc.laz: not a readable LAS/LAZ file, or truncated" in out.err
     assert "1 problem(s)" in out.out and "Traceback" not in out.err
+
+
+@pytest.mark.parametrize("exc", [
+    PermissionError(errno.EACCES, "Permission denied", "/data/scene/MANIFEST.json"),
+    OSError(errno.EROFS, "Read-only file system", "/mnt/ro/work/.lock"),
+    IsADirectoryError(errno.EISDIR, "Is a directory", "/data/dem.tif"),
+    FileNotFoundError(errno.ENOENT, "No such file or directory", "/data/gone.laz"),
+])  # fmt: skip
+def test_os_errors_on_user_paths_are_one_line(exc, monkeypatch, capsys):
+    """At the command boundary an OSError naming a file is bad input: exit 2, one line naming
+    the file (root ignores file modes, so the errors are raised by the command itself)."""
+    _command_raising(monkeypatch, exc)
+    assert main(["gdem", "info", "x.tif"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"uavid3d gdem: error: {exc.filename}: {exc.strerror}\n"
+
+
+@pytest.mark.parametrize("exc", [OSError(errno.ENOMEM, "Cannot allocate memory"), RuntimeError("a bug")])
+def test_other_failures_keep_their_traceback(exc, monkeypatch):
+    """An unexpected exception is a bug: it is not turned into one line."""
+    _command_raising(monkeypatch, exc)
+    with pytest.raises(type(exc)):
+        main(["gdem", "info", "x.tif"])
+
+
+def _command_raising(monkeypatch, exc) -> None:
+    import uavid3d.cli as cli
+
+    build = cli.build_parser
+
+    def parser():
+        p = build()
+        real = p.parse_args
+
+        def parse(argv=None):
+            args = real(argv)
+
+            def fail(_args):
+                raise exc
+
+            args.func = fail
+            return args
+
+        p.parse_args = parse
+        return p
+
+    monkeypatch.setattr(cli, "build_parser", parser)

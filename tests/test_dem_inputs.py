@@ -261,3 +261,33 @@ def test_gdem_prepare_names_the_part_of_the_view_the_dem_misses(tmp_path, capsys
                         str(tmp_path / "t2"), "--density", "0.02"], capsys)  # fmt: skip
     assert rc == 2 and "margin.tif: the DEM does not cover 100% of the cameras' view area" in err
     assert "the whole view" in err
+
+
+def test_a_vrt_gdem_is_published_with_its_tiles(tmp_path):
+    """The scene's gdem/ opens without the recipe's inputs: a VRT's tiles are copied next to
+    it and the VRT names them relative to itself (builder/publish.py)."""
+    import shutil
+
+    from uavid3d.builder.publish import vrt_with_local_tiles
+
+    H, W, split = 20, 30, 15
+    z, tr = posts(LON0 - split * DLON, LAT0 + 0.012, H, W)
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    west = write_point_tif(tmp_path / "a/tile.tif", z[:, : split + 1], tr)
+    tr_e = from_origin(LON0 - DLON / 2, LAT0 + 0.012 + ARC / 2, DLON, ARC)
+    east = write_point_tif(tmp_path / "b/tile.tif", z[:, split:], tr_e)  # the same file name
+    vrt = tmp_path / "mosaic.vrt"
+    vrt.write_text(_vrt(tr, H, W, [(west, 0, split + 1), (east, split, W - split)]))
+    data, tiles = vrt_with_local_tiles(vrt)
+    assert [n for n, _ in tiles] == ["tile.tif", "001_tile.tif"]
+    scene = tmp_path / "scene" / "gdem"
+    scene.mkdir(parents=True)
+    (scene / "mosaic.vrt").write_bytes(data)
+    for name, p in tiles:
+        shutil.copyfile(p, scene / name)
+    shutil.rmtree(tmp_path / "a"), shutil.rmtree(tmp_path / "b")  # the inputs are gone
+    with rasterio.open(scene / "mosaic.vrt") as ds:
+        assert np.allclose(ds.read(1), z.astype(np.float32))
+    vrt.write_text(_vrt(tr, H, W, [(tmp_path / "lost.tif", 0, W)]))
+    with pytest.raises(InputError, match="its tile .*lost.tif does not exist"):
+        vrt_with_local_tiles(vrt)

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -81,27 +82,76 @@ def test_srt_altitude_datum_must_be_stated(srt_world):
         _recipe(srt_world, {"files": "flightlog/{sequence}.SRT", "height_offset_m": -45.3})
 
 
-def test_srt_georeferences_the_build_as_well_as_the_csv(srt_world, tmp_path):
+@pytest.fixture(scope="module")
+def srt_flight(tmp_path_factory):
+    """A longer flight (10 frames per sequence): 4 frames of an orbit leave too few SfM points."""
+    return generate_world("tiny", tmp_path_factory.mktemp("srt10") / "tiny", srt=True, frames=10)
+
+
+def test_srt_georeferences_the_build_as_well_as_the_csv(srt_flight, tmp_path):
     from uavid3d.builder.pipeline import run_build
 
     stated = {"crs": "EPSG:4326", "vertical_datum": "ellipsoidal", "height_offset_m": -45.3}
-    csv = _recipe(srt_world, {"files": "flightlog/{sequence}.csv", **stated})
-    srt = _recipe(srt_world, {"files": "flightlog/{sequence}.SRT", **stated})
+    csv = _recipe(srt_flight, {"files": "flightlog/{sequence}.csv", **stated})
+    srt = _recipe(srt_flight, {"files": "flightlog/{sequence}.SRT", **stated})
     run_build(csv, tmp_path / "csv", until="georeg")
     run_build(srt, tmp_path / "srt", until="georeg")
     g_csv = _georeg(tmp_path / "csv")
     g_srt = _georeg(tmp_path / "srt")
     i_csv, i_srt = g_csv["init"], g_srt["init"]
     assert i_srt["method"] == i_csv["method"] == "flightlog"
-    assert i_srt["frames"] == i_csv["frames"] >= 3  # every registered frame synchronised by FrameCnt
+    assert i_srt["frames"] == i_csv["frames"] >= 8  # every registered frame synchronised by FrameCnt
     # The initial similarity from the SRT puts the reconstruction as close to the LiDAR as the
     # CSV's does (the 6-decimal positions move it by centimetres, not metres).
     d_csv, d_srt = i_csv["median_distance_to_lidar_m"], i_srt["median_distance_to_lidar_m"]
-    print(f"after the flight-record alignment: SfM -> LiDAR median {d_csv:.2f} m (CSV), {d_srt:.2f} m (SRT); "
-          f"scale {i_csv['scale']:.4f} vs {i_srt['scale']:.4f}")
     assert abs(d_srt - d_csv) < 0.5 and d_srt < 5.0
     assert abs(i_srt["scale"] / i_csv["scale"] - 1) < 0.02
     assert abs(i_srt["median_dz_to_lidar_m"] - i_csv["median_dz_to_lidar_m"]) < 0.3
+    # The final camera centres. Without GCPs the horizontal position rests on the GPS (0.8 m
+    # noise plus a random walk) and on a LiDAR fit of ~100 SfM points over flat ground, which
+    # the flight-log positions hold at 3 m (refine_sigma_flightlog_m): the two builds, whose
+    # inputs differ only by the SRT's rounding, may settle in fits up to that far apart, and
+    # both stay within twice it of the truth (before the fix 13.5 m with the CSV and 7.8 m with
+    # the SRT here, 31 m and 1130 m on the 4-frame flight: the LiDAR-only refinement stepped
+    # along directions flat ground does not measure).
+    gt = _gt_centres(srt_flight / "gt" / "tiny-a")
+    c_csv, c_srt = _centres(tmp_path / "csv"), _centres(tmp_path / "srt")
+    assert sorted(c_csv) == sorted(c_srt) and len(c_csv) >= 8
+    between = [np.linalg.norm(c_srt[k] - c_csv[k]) for k in c_csv]
+    e_csv = np.median([np.linalg.norm(c_csv[k] - gt[k]) for k in c_csv])
+    e_srt = np.median([np.linalg.norm(c_srt[k] - gt[k]) for k in c_srt])
+    print(f"camera centres vs truth: median {e_csv:.2f} m (CSV), {e_srt:.2f} m (SRT); "
+          f"SRT vs CSV: max {max(between):.2f} m")
+    assert max(between) < 3.0
+    assert e_csv < 6.0 and e_srt < 6.0
+    for g in (g_csv, g_srt):
+        assert "rejected" not in g["icp"]["levels"][-1]  # the refinement improved its cost
+        assert g["residuals"]["sfm_to_lidar_stable"]["median_m"] < 2.5
+
+
+def _centres(wd, scene="tiny-a") -> dict:
+    """World camera centres (CRS coordinates) of a build's georeg model, by frame id."""
+    import pycolmap
+
+    g = _georeg(wd, scene)
+    rec = pycolmap.Reconstruction(str(wd / "build" / scene / "georeg" / "model"))
+    shift = np.asarray(g["global_shift"])
+    return {Path(im.name).stem: im.projection_center() + shift for im in rec.images.values() if im.has_pose}
+
+
+def _gt_centres(gt) -> dict:
+    import csv
+    import json
+
+    from scipy.spatial.transform import Rotation
+
+    shift = np.asarray(json.loads((gt / "scene.json").read_text())["global_shift"])
+    out = {}
+    with open(gt / "frames.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            R = Rotation.from_quat([float(r[k]) for k in ("qx", "qy", "qz", "qw")]).as_matrix()
+            out[r["frame_id"]] = -R.T @ np.array([float(r[k]) for k in ("tx", "ty", "tz")]) + shift
+    return out
 
 
 def _georeg(wd, scene="tiny-a"):

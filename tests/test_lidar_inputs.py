@@ -119,6 +119,23 @@ def test_reader_reprojects_gk_to_utm_to_the_millimetre(tiny_world, gk_inputs):
     assert len(got) == len(xyz) and d.max() < 0.002  # 1 mm tiles + the round trip
 
 
+def test_dense_roof_check_reads_gk_tiles_like_georeg(tiny_world, gk_inputs):
+    """The dense stage's roof check (mvs/qa.py) reads the LiDAR through the same reprojecting
+    reader as georeg: the GK tiles give the UTM roof points, cropped in the world frame."""
+    from scipy.spatial import cKDTree
+
+    from uavid3d.mvs.qa import read_lidar_points
+
+    shift = np.array([365000.0, 5786300.0, 0.0])
+    box = (np.array([-150.0, -150.0, -100.0]), np.array([150.0, 150.0, 200.0]))
+    want = read_lidar_points(lidar_files(tiny_world / "lidar"), shift=shift, bbox=box)
+    gk = lidar_files(gk_inputs / "lidar_gk")
+    assert len(read_lidar_points(gk, shift=shift, bbox=box)) == 0  # as stored: GK numbers, out of the box
+    got = read_lidar_points(gk, shift=shift, bbox=box, to_crs="EPSG:25832", las_crs=GK)
+    assert len(want) > 1000 and len(got) == len(want)
+    assert cKDTree(want).query(got, k=1, workers=1)[0].max() < 0.002
+
+
 def test_disagreeing_and_truncated_tiles_are_named(tiny_recipe, tiny_world, tmp_path):
     xyz, cls = read_all(tiny_world)
     root = tmp_path / "inputs"

@@ -79,7 +79,8 @@ def _lidar(recipe, geo: dict) -> tuple[list[Path], list[float]]:
     return recipe.resolve_glob(lid.files), [shift[0], shift[1], shift[2] - float(lid.height_offset_m or 0.0)]
 
 
-def _run_mvs(conf: dict, ws: Path, out: Path, names: list[str], lidar, shift, masks, log: Path, checkpoint) -> None:
+def _run_mvs(conf: dict, ws: Path, out: Path, names: list[str], lidar, shift, masks, log: Path, checkpoint,
+             lidar_crs=None) -> None:  # fmt: skip
     """:func:`uavid3d.mvs.stage.main` with COLMAP's output in ``log`` and a progress bar."""
     from tqdm.auto import tqdm
 
@@ -94,7 +95,8 @@ def _run_mvs(conf: dict, ws: Path, out: Path, names: list[str], lidar, shift, ma
             if checkpoint is not None:
                 checkpoint()
 
-        mvs_main(conf, ws, out, frames=names, lidar=lidar, lidar_shift=shift, masks=masks, checkpoint=tick)
+        mvs_main(conf, ws, out, frames=names, lidar=lidar, lidar_shift=shift, lidar_crs=lidar_crs, masks=masks,
+                 checkpoint=tick)  # fmt: skip
 
 
 def _drop_intermediate(out: Path, ws: Path) -> None:
@@ -150,7 +152,10 @@ def main(recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, out: Path, *
     masks = Path(frames_dir) / "masks"  # the recipe's masks as the frames stage resized them
     masks = masks if masks.is_dir() else None
     say(f"back-end {conf['backend']} on {len(names)} dense frames ({len(registered)} posed views)")
-    _run_mvs(conf, ws, out, names, lidar, shift, masks, Path(log_dir or out) / "colmap.log", checkpoint)
+    # The roof check reads the LiDAR in the scene's CRS, reprojected like the georeg stage does.
+    lid = recipe.georef.lidar
+    crs = (recipe.location.crs, lid.crs) if lid is not None else None
+    _run_mvs(conf, ws, out, names, lidar, shift, masks, Path(log_dir or out) / "colmap.log", checkpoint, crs)
     if not conf["keep_intermediate"]:
         _drop_intermediate(out, ws)
     return _summary(out, say)

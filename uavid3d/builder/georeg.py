@@ -75,6 +75,9 @@ PRESETS = {
         "refine_dists_m": [2.0, 1.0, 0.5],
         "refine_sigma_lidar_m": 0.1,
         "refine_sigma_gcp_m": 0.05,
+        # The flight log's camera positions hold the refinement where no GCPs do (x, y, z: GPS
+        # is metres sideways; its altitude has a bias the LiDAR measures better).
+        "refine_sigma_flightlog_m": [3.0, 3.0, 10.0],
         "refine_voxel_m": 1.0,
         "refine_max_scale_change": 0.02,
         **_POINTS,
@@ -270,14 +273,17 @@ class _Run:
     def refine(self, src, Ls, T, levels, src_ok, stable) -> np.ndarray:
         """Robust point-to-plane refinement (+ GCPs); kept only when the scale stays put."""
         conf = self.conf
-        gsrc, gtgt = (self.gcp_pts[0], self.gcp_pts[1]) if self.report["init"]["method"] == "gcp" else (None, None)
+        gcp = self.report["init"]["method"] == "gcp"
+        # Without GCPs the flight log's camera positions hold what flat ground leaves loose.
+        gsrc, gtgt = self.gcp_pts[:2] if gcp else (self.fl_pts or (None, None))
         # Point-to-plane residuals alone shrink with the scale (a cloud collapsed onto one plane
         # fits perfectly): the scale is refined only where GCPs hold it.
-        with_scale = bool(conf["refine_scale"]) and gsrc is not None and len(gsrc) >= 3
+        with_scale = bool(conf["refine_scale"]) and gcp and gsrc is not None and len(gsrc) >= 3
         M, ref = robust_refine(src, Ls, lidar_normals(Ls), T, gcp_src=gsrc, gcp_tgt=gtgt,
                                dists=conf["refine_dists_m"], sigma_lidar=conf["refine_sigma_lidar_m"],
-                               sigma_gcp=conf["refine_sigma_gcp_m"], voxel=conf["refine_voxel_m"],
-                               scale=with_scale)  # fmt: skip
+                               sigma_gcp=conf["refine_sigma_gcp_m" if gcp else "refine_sigma_flightlog_m"],
+                               voxel=conf["refine_voxel_m"], scale=with_scale,
+                               anchors="GCPs" if gcp else "flight-log positions")  # fmt: skip
         ds = sim3_from_matrix(M)[0] / sim3_from_matrix(T)[0] - 1
         if abs(ds) > conf["refine_max_scale_change"]:
             ref["rejected"] = f"scale changed by {ds:+.2%}; kept the ICP result"

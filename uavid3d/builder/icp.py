@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 __all__ = ["sim3_matrix", "sim3_from_matrix", "apply_sim3", "pycolmap_sim3", "sim3_to_matrix",
-           "statistical_outlier_removal", "scaled_icp", "lidar_normals", "robust_refine"]  # fmt: skip
+           "statistical_outlier_removal", "scaled_icp", "lidar_normals", "robust_refine", "refine_cost"]  # fmt: skip
 
 
 def sim3_matrix(scale: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -101,7 +101,8 @@ def lidar_normals(pts: np.ndarray, radius: float = 1.0) -> np.ndarray:
 
 def robust_refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, init: np.ndarray, *,
                   gcp_src=None, gcp_tgt=None, dists=(2.0, 1.0, 0.5), sigma_lidar=0.1, sigma_gcp=0.05,
-                  tukey=3.0, voxel=1.0, iterations=15, scale=True, tree=None) -> tuple[np.ndarray, dict]:  # fmt: skip
+                  tukey=3.0, voxel=1.0, iterations=15, scale=True, tree=None,
+                  anchors="GCPs") -> tuple[np.ndarray, dict]:  # fmt: skip
     """Robust refinement of a similarity: Gauss-Newton on point-to-plane distances from ``src``
     (model frame) to the LiDAR (``tgt`` with normals), Tukey-weighted at ``tukey`` sigma, plus
     the GCPs as point constraints when given.
@@ -112,20 +113,23 @@ def robust_refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, ini
     the GCPs alone were within 0.1 m. Here the LiDAR residuals are thinned to one per
     ``voxel`` (neighbouring points share their errors) and weighted by ``sigma_lidar``, the
     GCPs by ``sigma_gcp``, so each source decides the directions it actually measures.
-    ``scale=False`` keeps the scale (a rigid refinement)."""
+    ``sigma_gcp`` may be per axis (x, y, z): the flight log's camera positions are such point
+    constraints too (``anchors`` names them in the report), metres sideways, loose in height.
+    ``scale=False`` keeps the scale (a rigid refinement).
+
+    Gauss-Newton on a few residuals can take a step along a direction nothing measures and
+    leave the LiDAR altogether; the robust cost (:func:`refine_cost`) is compared before and
+    after and the start kept when the refinement made it worse (``rejected`` says so)."""
     from scipy.spatial import cKDTree
 
     tree = tree or cKDTree(tgt)
     M = np.asarray(init, dtype=np.float64).copy()
     use_gcp = gcp_src is not None and len(gcp_src) > 0
+    sg = [float(v) for v in np.broadcast_to(np.asarray(sigma_gcp, dtype=np.float64), (3,))]
     n_used = 0
     for dmax in dists:
         for _ in range(iterations):
-            P = apply_sim3(M, src)
-            if voxel:
-                key = np.floor(P / voxel).astype(np.int64)
-                _, first = np.unique(key, axis=0, return_index=True)
-                P = P[np.sort(first)]
+            P = _thin(apply_sim3(M, src), voxel)
             dd, nn = tree.query(P, distance_upper_bound=dmax, workers=1)
             ok = np.isfinite(dd)
             P, q, n = P[ok], tgt[nn[ok]], tgt_normals[nn[ok]]
@@ -142,9 +146,9 @@ def robust_refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, ini
                 for ax in range(3):
                     e = np.zeros(3)
                     e[ax] = 1.0
-                    Jg = np.c_[np.cross(gc, e), np.tile(e, (len(gc), 1)), gc[:, ax]] / sigma_gcp
+                    Jg = np.c_[np.cross(gc, e), np.tile(e, (len(gc), 1)), gc[:, ax]] / sg[ax]
                     A += Jg.T @ Jg
-                    b -= Jg.T @ ((Gp - gcp_tgt)[:, ax] / sigma_gcp)
+                    b -= Jg.T @ ((Gp - gcp_tgt)[:, ax] / sg[ax])
             if not scale:
                 A, b = A[:6, :6], b[:6]
             x = np.linalg.lstsq(A, b, rcond=None)[0]
@@ -156,10 +160,41 @@ def robust_refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, ini
             n_used = int((w > 0).sum())
             if np.linalg.norm(x) < 1e-9:
                 break
-    return M, {"kind": "robust point-to-plane (Tukey) + GCPs" if use_gcp else "robust point-to-plane (Tukey)",
-               "refines": "similarity" if scale else "rigid", "lidar_residuals": n_used,
-               "gcps": int(len(gcp_src)) if use_gcp else 0, "sigma_lidar_m": sigma_lidar,
-               "sigma_gcp_m": sigma_gcp, "voxel_m": voxel, "max_corr_m": list(dists), "scale": sim3_from_matrix(M)[0]}  # fmt: skip
+    kind = "robust point-to-plane (Tukey)" + (f" + {anchors}" if use_gcp else "")
+    rep = {"kind": kind, "refines": "similarity" if scale else "rigid", "lidar_residuals": n_used,
+           ("gcps" if anchors == "GCPs" else "anchors"): int(len(gcp_src)) if use_gcp else 0,
+           "sigma_lidar_m": sigma_lidar, "sigma_gcp_m": sigma_gcp, "voxel_m": voxel, "max_corr_m": list(dists)}  # fmt: skip
+    cost = {"dmax": dists[-1], "sigma_lidar": sigma_lidar, "tukey": tukey, "voxel": voxel, "tree": tree,
+            "points": (gcp_src, gcp_tgt, sg) if use_gcp else None}  # fmt: skip
+    c0, c1 = refine_cost(init, src, tgt, tgt_normals, **cost), refine_cost(M, src, tgt, tgt_normals, **cost)
+    if not c1 <= c0:  # also a NaN step
+        rep["rejected"] = f"robust cost rose from {c0:.4g} to {c1:.4g}; kept the start"
+        M = np.asarray(init, dtype=np.float64).copy()
+    return M, {**rep, "scale": sim3_from_matrix(M)[0]}
+
+
+def refine_cost(M, src, tgt, tgt_normals, *, dmax, sigma_lidar, tukey, voxel, tree, points=None) -> float:
+    """The robust refinement's cost at ``M``: Tukey's rho of the point-to-plane residuals (one
+    per ``voxel``; a point with no LiDAR within ``dmax`` counts as a full outlier) plus half the
+    squared, sigma-scaled residuals of the point constraints ``points`` = (src, tgt, sigma_xyz)."""
+    P = _thin(apply_sim3(M, src), voxel)
+    dd, nn = tree.query(P, distance_upper_bound=dmax, workers=1)
+    ok = np.isfinite(dd)
+    r = np.full(len(P), np.inf)
+    r[ok] = np.einsum("ij,ij->i", P[ok] - tgt[nn[ok]], tgt_normals[nn[ok]]) / sigma_lidar
+    inl = np.abs(r) < tukey
+    cost = tukey**2 / 6 * (np.sum(1 - (1 - (r[inl] / tukey) ** 2) ** 3) + np.sum(~inl))
+    if points is not None:
+        cost += 0.5 * float(np.sum(((apply_sim3(M, points[0]) - points[1]) / np.asarray(points[2])) ** 2))
+    return float(cost)
+
+
+def _thin(P: np.ndarray, voxel: float) -> np.ndarray:
+    """One point per ``voxel`` (the first in input order); all of them for ``voxel`` 0."""
+    if not voxel:
+        return P
+    _, first = np.unique(np.floor(P / voxel).astype(np.int64), axis=0, return_index=True)
+    return P[np.sort(first)]
 
 
 def _rotvec(w: np.ndarray) -> np.ndarray:

@@ -12,13 +12,15 @@ __all__ = ["read_lidar_points", "lidar_check", "observed_by_views", "depth_vs_gt
            "summarize_depth_vs_gt"]  # fmt: skip
 
 
-def read_lidar_points(paths, *, classes=(6,), shift=(0.0, 0.0, 0.0), bbox=None,
+def read_lidar_points(paths, *, classes=(6,), shift=(0.0, 0.0, 0.0), bbox=None, to_crs=None, las_crs=None,
                       chunk_size: int = 2_000_000) -> np.ndarray:  # fmt: skip
     """Points (N, 3) of the given ASPRS ``classes`` (default roofs) from LAS/LAZ files, minus the
     global ``shift`` (world frame), optionally cropped to ``bbox`` = (min xyz, max xyz) in the
-    world frame: :func:`uavid3d.geo.lidar.read_lidar`."""
+    world frame: :func:`uavid3d.geo.lidar.read_lidar`, which reprojects x, y from the tiles' CRS
+    (``las_crs``, else their headers) to ``to_crs`` as the georeg stage reads them."""
     b = None if bbox is None else (*np.asarray(bbox[0]), *np.asarray(bbox[1]))
-    return read_lidar(paths, classes=classes, shift=shift, bbox=b, chunk=chunk_size)[0]
+    return read_lidar(paths, classes=classes, shift=shift, bbox=b, to_crs=to_crs, las_crs=las_crs,
+                      chunk=chunk_size)[0]  # fmt: skip
 
 
 def distance_stats(d, *, unit: str = "", percentiles=(80,), below=(0.35,), above=(1.0,),

@@ -20,6 +20,8 @@ Inputs:
     overwrite: recompute even when ``out/dense.json`` records the same inputs and conf.
     lidar, lidar_shift, lidar_classes: LAS/LAZ files for the roof check, the global shift to
         subtract from their coordinates (the world frame's shift), classes (default (6,)).
+    lidar_crs: (scene CRS, the tiles' declared CRS or None for their headers): the roof check
+        reprojects the LiDAR like the georeg stage does; None reads it as stored.
     masks: folder of horizon masks, ``<name>.png`` or ``<stem>.png`` per frame, 0 = no depth
         there (sky, horizon); used by the sweep, the fusion and the labels.
 
@@ -342,15 +344,16 @@ def _write_labels(out: Path, cloud: np.ndarray, model, frames, conf, mask_arrays
     return stats, views_for_qa
 
 
-def _roof_check(cloud: np.ndarray, lidar: list[Path], lidar_shift, views_for_qa, conf) -> dict | None:
+def _roof_check(cloud: np.ndarray, lidar: list[Path], lidar_shift, views_for_qa, conf, lidar_crs=None) -> dict | None:
     """Distances of the cleaned cloud to the LiDAR's roof points (None without LiDAR)."""
     if not lidar:
         return None
     from .qa import lidar_check, read_lidar_points
 
     lo, hi = cloud.min(axis=0) - 5.0, cloud.max(axis=0) + 5.0
+    to_crs, las_crs = lidar_crs or (None, None)
     L = read_lidar_points(lidar, classes=tuple(conf["lidar"]["classes"]), shift=lidar_shift,
-                          bbox=(lo, hi))  # fmt: skip
+                          bbox=(lo, hi), to_crs=to_crs, las_crs=las_crs)  # fmt: skip
     roof = lidar_check(cloud, L, views=views_for_qa, k=conf["lidar"]["k"])
     roof["classes"] = list(conf["lidar"]["classes"])
     log.info("LiDAR roof check: %s", roof["point_to_surface"])
@@ -376,7 +379,8 @@ class _Timer:
 
 def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | None = None,
          overwrite: bool = False, lidar: list[Path] | None = None,
-         lidar_shift=(0.0, 0.0, 0.0), masks: Path | None = None, checkpoint=None) -> Path:  # fmt: skip
+         lidar_shift=(0.0, 0.0, 0.0), lidar_crs=None, masks: Path | None = None,
+         checkpoint=None) -> Path:  # fmt: skip
     """Run the dense stage; see the module docstring for inputs and outputs. Returns the path
     of the stage record ``out/dense.json``.
 
@@ -415,7 +419,7 @@ def main(conf: dict | str, workspace: Path, out: Path, *, frames: list[str] | No
     timer.lap("clean")
     label_stats, views_for_qa = _write_labels(out, cloud, model, frames, conf, mask_arrays)
     timer.lap("labels")
-    roof = _roof_check(cloud, lidar, lidar_shift, views_for_qa, conf)
+    roof = _roof_check(cloud, lidar, lidar_shift, views_for_qa, conf, lidar_crs)
     qa = _qa(conf["backend"], frames, pts, cloud, timer, label_stats, per_frame, roof)
     atomic_write_json(out / "qa.json", qa)
     names = [*(depth_relpath(n) for n in label_stats), "qa.json", "dense_cloud.ply"]
