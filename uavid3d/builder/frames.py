@@ -14,6 +14,12 @@ Two paths, depending on whether the recipe knows the camera:
   (width = ``frames.size`` W), so that SfM can estimate a square-pixel distortion model; the
   ``sfm`` stage undistorts and resizes to ``frames.size`` afterwards.
 
+Semantic labels (a sequence's UAVid colour PNGs, :meth:`.recipe.Recipe.labels_dir`) are matched
+to frames by file name and written as class indices at the source size,
+``OUT/labels/<sequence>/<frame_id>.png`` (the frame's ``label`` in ``frames.json``; frames without
+a label file have none); the ``publish`` stage warps them onto the published frames
+(:mod:`.labels`).
+
 ``OUT/frames.json`` lists the frames (id, sequence, source index, time, kind, source file) and
 per sequence how source pixels map to the frames (source camera or scale), which the
 georeferencing stage needs for GCP observations.
@@ -282,6 +288,24 @@ def video_task(src: str, indices: list[int], dsts: list[str], cam_json, out_hw, 
     return written
 
 
+def label_task(src: str, dst: str, expect_wh) -> str:
+    """A UAVid colour label -> class-index PNG (:mod:`uavid3d.store.semantic`) at the source
+    size; a colour outside UAVid's palette or another size than the frames is an error."""
+    from ..store import StoreError, semantic
+
+    dst_p = Path(dst)
+    if not dst_p.exists():
+        try:
+            idx = semantic.read_colors(src)
+        except StoreError as e:
+            raise RecipeError(str(e)) from None
+        if (idx.shape[1], idx.shape[0]) != tuple(expect_wh):
+            raise RecipeError(f"{src}: label image is {idx.shape[1]}x{idx.shape[0]}, the sequence's frames "
+                              f"are {expect_wh[0]}x{expect_wh[1]}")  # fmt: skip
+        atomic_write_bytes(dst_p, semantic.encode_png(idx))
+    return dst
+
+
 def mask_task(src: str, dst: str, out_hw) -> str:
     """A mask (0 = masked out, COLMAP's convention) resized with nearest neighbour."""
     import cv2
@@ -326,27 +350,44 @@ def _sequence_info(recipe: Recipe, seq, sw: int, sh: int, fps) -> tuple[dict, tu
     return info, out_hw, cam_json
 
 
+def _matching_files(folder: Path, fl: list[dict], from_files: bool, exts: tuple[str, ...]):
+    """(frame, file) for every frame with a file of the same name in ``folder`` (the source
+    image's name; ``<index:06d>`` for a video frame)."""
+    for f in fl:
+        src_name = Path(f["source"].split("#")[0]).stem if from_files else f"{f['index']:06d}"
+        hit = next((c for c in (folder / f"{src_name}{e}" for e in exts) if c.exists()), None)
+        if hit is not None:
+            yield f, hit
+
+
 def _mask_tasks(recipe: Recipe, seq, fl: list[dict], from_files: bool, out: Path) -> list[tuple]:
     """Resize tasks of the sequence's masks (the frames that have one get ``mask``)."""
     mdir = recipe.resolve(recipe.masks.format(sequence=seq.name))
     tasks = []
-    for f in fl:
-        src_name = Path(f["source"].split("#")[0]).stem if from_files else f"{f['index']:06d}"
-        cands = [mdir / f"{src_name}{e}" for e in (".png", ".jpg", ".png.png")]
-        hit = next((c for c in cands if c.exists()), None)
-        if hit is not None:
-            f["mask"] = f"masks/{seq.name}/{f['frame_id']}.png"
-            tasks.append((str(hit), str(out / f["mask"]), tuple(recipe.frames.size)))
+    for f, hit in _matching_files(mdir, fl, from_files, (".png", ".jpg", ".png.png")):
+        f["mask"] = f"masks/{seq.name}/{f['frame_id']}.png"
+        tasks.append((str(hit), str(out / f["mask"]), tuple(recipe.frames.size)))
     return tasks
 
 
-def _plan_tasks(recipe: Recipe, frames: list[dict], conf: dict, out: Path) -> tuple[dict, list, list, list]:
-    """(sequence infos, image tasks, video tasks, mask tasks) of the planned frames."""
+def _label_tasks(recipe: Recipe, seq, fl: list[dict], from_files: bool, out: Path, source_wh) -> list[tuple]:
+    """Conversion tasks of the sequence's labels (the frames that have one get ``label``)."""
+    ldir = recipe.labels_dir(seq)
+    tasks = []
+    for f, hit in _matching_files(ldir, fl, from_files, (".png",)) if ldir is not None else ():
+        f["label"] = f"labels/{seq.name}/{f['frame_id']}.png"
+        tasks.append((str(hit), str(out / f["label"]), tuple(source_wh)))
+    return tasks
+
+
+def _plan_tasks(recipe: Recipe, frames: list[dict], conf: dict, out: Path) -> tuple[dict, list, list, list, list]:
+    """(sequence infos, image tasks, video tasks, mask tasks, label tasks) of the planned
+    frames."""
     by_seq: dict[str, list[dict]] = {}
     for f in frames:
         by_seq.setdefault(f["sequence"], []).append(f)
     seq_info = {}
-    tasks_img, tasks_vid, tasks_mask = [], [], []
+    tasks_img, tasks_vid, tasks_mask, tasks_label = [], [], [], []
     for seq in recipe.sequences:
         idx, files, fps, (sw, sh) = _source_frames(recipe, seq)
         seq_info[seq.name], out_hw, cam_json = _sequence_info(recipe, seq, sw, sh, fps)
@@ -361,7 +402,8 @@ def _plan_tasks(recipe: Recipe, frames: list[dict], conf: dict, out: Path) -> tu
                               [str(out / f["image"]) for f in fl], *args))  # fmt: skip
         if recipe.masks is not None:
             tasks_mask += _mask_tasks(recipe, seq, fl, files is not None, out)
-    return seq_info, tasks_img, tasks_vid, tasks_mask
+        tasks_label += _label_tasks(recipe, seq, fl, files is not None, out, (sw, sh))
+    return seq_info, tasks_img, tasks_vid, tasks_mask, tasks_label
 
 
 def main(conf: dict, recipe: Recipe, out: Path, overwrite: bool = False, *, executor=None,
@@ -383,13 +425,16 @@ def main(conf: dict, recipe: Recipe, out: Path, overwrite: bool = False, *, exec
 
         shutil.rmtree(out / "images", ignore_errors=True)
         shutil.rmtree(out / "masks", ignore_errors=True)
+        shutil.rmtree(out / "labels", ignore_errors=True)
     executor = executor or LocalExecutor()
     frames = plan_frames(recipe)
-    seq_info, tasks_img, tasks_vid, tasks_mask = _plan_tasks(recipe, frames, conf, out)
+    seq_info, tasks_img, tasks_vid, tasks_mask, tasks_label = _plan_tasks(recipe, frames, conf, out)
     done = lambda i, r: checkpoint() if checkpoint else None  # noqa: E731
     executor.run_all(image_task, tasks_img, desc="frames", on_done=done)
     executor.run_all(video_task, tasks_vid, desc="frames (videos)", on_done=done)
     executor.run_all(mask_task, tasks_mask, desc="masks", on_done=done)
+    if tasks_label:
+        executor.run_all(label_task, tasks_label, desc="labels", on_done=done)
     atomic_write_json(index_path, {"size": list(recipe.frames.size), "sequences": seq_info, "frames": frames})
     return index_path
 

@@ -1,6 +1,6 @@
 """Opening a recipe's inputs before any work: folders, image headers and sizes, videos, LAS
-headers (CRS), the GCP file's CRS line, flight logs, GDEM files, masks. Every problem is
-reported naming the file."""
+headers (CRS), the GCP file's CRS line, flight logs, GDEM files, masks, label folders. Every
+problem is reported naming the file."""
 
 from __future__ import annotations
 
@@ -58,6 +58,18 @@ def _check_sequence(r: Recipe, i: int, s: Sequence, problems: list[str]) -> None
             problems.append(f"{path}: OpenCV cannot read this video ({key}.video)")
 
 
+def _check_labels(r: Recipe, i: int, s: Sequence, problems: list[str]) -> None:
+    """A label folder the recipe names exists and holds PNGs (the default Labels/ folder is
+    used only where it exists)."""
+    d = r.labels_dir(s)
+    if s.labels in (None, "none") or d is None:
+        return
+    if not d.is_dir():
+        problems.append(f"{d}: label folder not found ({r.name}: sequences[{i}].labels)")
+    elif not any(d.glob("*.png")):
+        problems.append(f"{d}: no label PNGs in the label folder ({r.name}: sequences[{i}].labels)")
+
+
 def _check_lidar(r: Recipe, problems: list[str]) -> None:
     """Every tile opened enough to find truncation; one CRS for all of them (the declared
     ``georef.lidar.crs`` or the tiles' own), which pyproj can take to ``location.crs``; its
@@ -113,6 +125,7 @@ def check_inputs(r: Recipe) -> list[str]:
         return [f"{r.inputs_dir}: inputs folder not found ({r.name}: 'inputs' or --inputs)"]
     for i, s in enumerate(r.sequences):
         _check_sequence(r, i, s, problems)
+        _check_labels(r, i, s, problems)
     g = r.georef
     if g.lidar is not None:
         _check_lidar(r, problems)

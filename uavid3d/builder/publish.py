@@ -5,6 +5,7 @@ Written into a staging folder that the pipeline moves into ``WORKDIR/dataset/<sc
 when everything (MANIFEST last) is in place, so a published scene is never partial:
 
 * ``rgb/``, ``depth/`` (uint16 PNG, metres x ``depth_scale``), ``frames.csv``, ``scene.json``;
+* ``semantic/``: the class-index labels of the frames that have one (:mod:`.labels`);
 * ``colmap/{cameras,images,points3D}.bin``: the georeferenced model (world frame);
 * ``qa/report.json``: registered frames, reprojection error, georeferencing residuals (ICP
   levels, SfM->LiDAR distances, GCPs), the dense stage's back-end and LiDAR roof check (mean,
@@ -197,10 +198,42 @@ def _add_gdem(writer: SceneWriter, recipe, sources: dict) -> None:
         return
     names = []
     for dem in recipe.resolve_glob(recipe.gdem.files):
-        writer.add_file(f"gdem/{dem.name}", dem.read_bytes())
+        data = dem.read_bytes()
+        if dem.suffix.lower() == ".vrt":  # its tiles travel too, next to it
+            data, tiles = vrt_with_local_tiles(dem)
+            for name, tile in tiles:
+                writer.add_file(f"gdem/{name}", tile.read_bytes())
+        writer.add_file(f"gdem/{dem.name}", data)
         names.append(f"gdem/{dem.name}")
     sources["gdem"] = {"files": names, "vertical_datum": recipe.gdem.vertical_datum,
                        "vertical_offset_m": recipe.gdem.vertical_offset_m}  # fmt: skip
+
+
+def vrt_with_local_tiles(vrt: Path) -> tuple[bytes, list[tuple[str, Path]]]:
+    """A GDAL VRT rewritten to name its tiles by file name next to it (``relativeToVRT="1"``),
+    and the (name, path) of each tile to copy there: the scene's ``gdem/`` then opens
+    wherever the dataset is copied. Tiles sharing a file name get a numbered prefix."""
+    import xml.etree.ElementTree as ET
+
+    from ..errors import InputError
+
+    try:
+        root = ET.fromstring(vrt.read_bytes())
+    except ET.ParseError as e:
+        raise InputError(f"{vrt}: not a GDAL VRT ({e})") from None
+    tiles: dict[Path, str] = {}
+    for el in root.iter("SourceFilename"):
+        src = Path((el.text or "").strip())
+        src = vrt.parent / src if el.get("relativeToVRT") == "1" else src
+        if not src.is_file():
+            raise InputError(f"{vrt}: its tile {src} does not exist")
+        name = tiles.get(src.resolve())
+        if name is None:
+            taken = set(tiles.values()) | {vrt.name}
+            name = src.name if src.name not in taken else f"{len(tiles):03d}_{src.name}"
+            tiles[src.resolve()] = name
+        el.text, el.attrib["relativeToVRT"] = name, "1"
+    return ET.tostring(root), [(n, p) for p, n in tiles.items()]
 
 
 def _report(recipe, frames_info: dict, plan: _Frames, sfm: dict, geo: dict, sparse: dict, dense_qa, hist) -> dict:
@@ -227,6 +260,7 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
 
     from .executor import LocalExecutor
     from .frames import read_frames_json
+    from .labels import publish_labels
     from .sparse import read_sparse_json
 
     conf = {**confs["default"], **(conf or {})}
@@ -254,6 +288,7 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
     for row, st in zip(plan.rows, executor.run_all(publish_frame_task, plan.tasks, desc="publish", on_done=done),
                        strict=True):  # fmt: skip
         row.update(st)
+    publish_labels(plan.records, frames_info, sfm, frames_dir, out, executor, done)
     for r in plan.records:
         writer.add_frame(r, None, None)
     for name in ("cameras.bin", "images.bin", "points3D.bin"):

@@ -12,6 +12,7 @@ A recipe says what a scene is made of and how to build it::
     sequences:
       - name: seq1
         images: sequences/seq1/Images  # an image folder ...
+        labels: sequences/seq1/Labels  # UAVid colour labels (default: Labels/ beside Images/)
       - name: seq2
         video: videos/seq2.mp4         # ... or a video file (OpenCV)
         sample_fps: 5
@@ -109,6 +110,9 @@ class Sequence:
     stop: int | None = None  # last source frame index (exclusive)
     kind: Literal["dense", "sparse"] | None = None
     dense_every: int | None = None
+    # Folder of UAVid colour label PNGs, matched to frames by file name; None: the "Labels"
+    # folder beside the images folder (UAVid's layout) when there is one; "none": no labels.
+    labels: str | None = None
 
 
 @dataclass
@@ -259,6 +263,13 @@ class Recipe:
             else:
                 out.append(self.resolve(pat))
         return sorted(set(out)) if out else [self.resolve(patterns[0])] if patterns else []
+
+    def labels_dir(self, seq: Sequence) -> Path | None:
+        """The sequence's label folder (:attr:`Sequence.labels`), or None when it has none."""
+        if seq.labels is not None:
+            return None if seq.labels == "none" else self.resolve(seq.labels.format(sequence=seq.name))
+        d = self.resolve(seq.images if seq.images is not None else seq.video).parent / "Labels"
+        return d if d.is_dir() else None
 
     def seq_value(self, seq: Sequence, key: str):
         """A per-sequence setting, falling back to the scene's ``frames`` section."""

@@ -39,6 +39,8 @@ def _frames_inputs(r: Recipe) -> list[Path]:
         if r.masks is not None:
             md = r.resolve(r.masks.format(sequence=s.name))
             out += sorted(md.glob("*")) if md.is_dir() else []
+        ld = r.labels_dir(s)
+        out += sorted(ld.glob("*.png")) if ld is not None and ld.is_dir() else []
     return out
 
 

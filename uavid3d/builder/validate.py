@@ -198,6 +198,8 @@ def _check_template(fname: str, key: str, value: str | None) -> None:
 def _check_georef(r, fname: str) -> None:
     g, datum = r.georef, r.location.vertical_datum
     _check_template(fname, "masks", r.masks)
+    for i, seq in enumerate(r.sequences):
+        _check_template(fname, f"sequences[{i}].labels", seq.labels)
     if g.flightlog is not None:
         _check_template(fname, "georef.flightlog.files", g.flightlog.files)
     if g.flightlog is not None and "{sequence}" not in g.flightlog.files and len(r.sequences) > 1:

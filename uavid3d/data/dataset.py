@@ -14,10 +14,18 @@ key               shape, dtype                 meaning
 ``agl``           () float64                   camera height above ground, metres (NaN if
                                                unknown)
 ``depth_range``   (2,) float64                 the scene's evaluation range [min, max] metres
+``semantic``      (1, H, W) uint8 or None      UAVid class index per pixel
+                                               (``uavid3d.store.semantic.CLASSES``; 255 = no
+                                               label); None for a frame without a label file
+                                               (frames.csv ``semantic`` 0): never made up
 ``scene``         str                          scene id (always present)
 ``frame``         str                          frame id ``<sequence>_<index:06d>`` (always)
 ``kind``          str                          ``dense`` or ``sparse`` (always)
 ================  ===========================  ===============================================
+
+``semantic`` is not loaded by default. A frame without a label gives None, which PyTorch's
+default collate refuses: select labelled frames (``UAVid3D.record(i).semantic``) or collate
+with your own function.
 
 K and the pose stay float64: world coordinates are only "near" the origin after the global shift,
 and float32 would cost centimetres there (``docs/conventions.md``).
@@ -40,7 +48,7 @@ from ..store import FrameRecord, SceneMeta, StoreError, verify
 __all__ = ["UAVid3D", "DatasetNotFoundError", "MODALITIES", "DEFAULT_MODALITIES", "KINDS",
            "FileScene", "image_to_float"]  # fmt: skip
 
-MODALITIES = ("image", "depth", "valid", "K", "cam_from_world", "agl", "depth_range")
+MODALITIES = ("image", "depth", "valid", "K", "cam_from_world", "agl", "depth_range", "semantic")
 DEFAULT_MODALITIES = ("image", "depth", "valid", "K", "cam_from_world", "agl")
 KINDS = ("dense", "sparse", "all")
 LAYOUTS = ("auto", "files", "packed")
@@ -78,6 +86,9 @@ class FileScene:
 
     def depth(self, frame_id: str) -> np.ndarray:
         return self.scene.load_depth(frame_id)
+
+    def semantic(self, frame_id: str) -> np.ndarray | None:
+        return self.scene.load_semantic(frame_id)
 
     def close(self) -> None:
         pass
@@ -247,6 +258,9 @@ class UAVid3D:
             sample["agl"] = np.array(rec.agl_m, dtype=np.float64)
         if "depth_range" in mods:
             sample["depth_range"] = np.array(src.meta.depth_range, dtype=np.float64)
+        if "semantic" in mods:
+            sem = src.semantic(rec.frame_id)
+            sample["semantic"] = None if sem is None else sem[None]
         if self.transforms is not None:
             sample = self.transforms(sample)
         return sample

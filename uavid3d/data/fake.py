@@ -42,14 +42,24 @@ def _frame(cam: Camera, T: np.ndarray, rng, boxes) -> tuple[np.ndarray, np.ndarr
     return np.clip(rgb, 0, 255).astype(np.uint8), depth
 
 
+def _labels(size, seed: int, n: int, unlabelled_every: int) -> np.ndarray | None:
+    """8x8 blocks of random classes (their own generator: the other arrays stay as they were)."""
+    if not unlabelled_every or n % unlabelled_every == unlabelled_every - 1:
+        return None
+    H, W = size
+    blocks = np.random.default_rng(seed).integers(0, 8, (H // 8 + 1, W // 8 + 1)).astype(np.uint8)
+    return np.ascontiguousarray(blocks.repeat(8, 0).repeat(8, 1)[:H, :W])
+
+
 def make_fake_dataset(root, *, scenes=("alpha", "beta"), sequences_per_scene: int = 1,
                       frames_per_sequence: int = 3, size=(64, 128), depth_format: str = "png16",
-                      sparse_every: int = 3, seed: int = 0) -> Path:  # fmt: skip
+                      sparse_every: int = 3, seed: int = 0, unlabelled_every: int = 0) -> Path:  # fmt: skip
     """Write a fake dataset at ``root``; returns ``root``.
 
     Scene ``k`` has sequences ``<scene>seq<j>`` (globally unique, as UAVid's are) with frames
     ``<sequence>_<index:06d>``; every ``sparse_every``-th frame is of kind ``sparse`` (about 2 %
-    of its pixels keep depth, like SfM points).
+    of its pixels keep depth, like SfM points). ``unlabelled_every`` > 0: every frame gets
+    blocky class-index labels except each ``unlabelled_every``-th (0: no labels at all).
     """
     root = Path(root)
     rng = np.random.default_rng(seed)
@@ -73,7 +83,7 @@ def make_fake_dataset(root, *, scenes=("alpha", "beta"), sequences_per_scene: in
                     if kind == "sparse":
                         depth = np.where(rng.random(depth.shape) < 0.02, depth, 0).astype(np.float32)
                     rec = FrameRecord(FrameRecord.make_id(seq, 10 * i), seq, 10 * i, kind, cam, T, agl)
-                    w.add_frame(rec, rgb, depth)
+                    w.add_frame(rec, rgb, depth, _labels(size, seed + n, n, unlabelled_every))
                     n += 1
     write_dataset_index(root, scenes, name="fake", protocol_version=PROTOCOL_VERSION)
     return root

@@ -10,7 +10,11 @@ scene folders so the scene manifests stay as they are)::
     rgb       (N, H, W, 3) uint8, one chunk per frame
     depth     (N, H, W) uint16 (png16 scenes, metres = value / depth_scale) or float32 (npy
               scenes), one chunk per frame
-    rgb_sha256, depth_sha256  (N,) str: sha256 of each frame's stored array (C order bytes)
+    semantic  (N, H, W) uint8 class indices, one chunk per frame: only in shards of scenes
+              with labels; a frame without one (frames.csv ``semantic`` 0) holds 255 and reads
+              as None, as in the file layout
+    rgb_sha256, depth_sha256[, semantic_sha256]  (N,) str: sha256 of each frame's stored
+              array (C order bytes)
 
 A flipped byte in a shard's data decodes silently to wrong pixels (924 m off, once), so every
 frame carries the checksums of its arrays: ``UAVid3D(..., checksum=True)`` checks them on every
@@ -93,6 +97,8 @@ def pack_scene(scene_dir, out_path, *, compression: str = "none", check: bool = 
                 rgb[i], dep[i] = a, d
                 sums["rgb"].append(_sha(rgb[i]))  # of what the shard holds, read back
                 sums["depth"].append(_sha(dep[i]))
+            if any(r.semantic for r in scene.frames):
+                sums["semantic"] = _pack_semantic(f, scene, comp)
             for k, v in sums.items():
                 f.create_dataset(f"{k}_sha256", data=v, dtype=h5py.string_dtype())
         os.replace(tmp, out_path)
@@ -101,6 +107,23 @@ def pack_scene(scene_dir, out_path, *, compression: str = "none", check: bool = 
             os.unlink(tmp)
         raise
     return out_path
+
+
+def _pack_semantic(f, scene, comp) -> list[str]:
+    """The ``semantic`` array of a labelled scene (255 for the frames without a label) and its
+    per-frame checksums."""
+    import numpy as np
+
+    from ..store import semantic
+
+    H, W = scene.meta.image_size
+    ds = f.create_dataset("semantic", (len(scene.frames), H, W), np.uint8, chunks=(1, H, W), compression=comp)
+    sums = []
+    for i, r in enumerate(scene.frames):
+        sem = scene.load_semantic(r.frame_id)
+        ds[i] = np.full((H, W), semantic.NONE, np.uint8) if sem is None else sem
+        sums.append(_sha(ds[i]))
+    return sums
 
 
 def _sha(a) -> str:
@@ -196,8 +219,11 @@ class PackedScene:
                 digest = f.attrs["manifest_sha256"]
                 ids = [s.decode() if isinstance(s, bytes) else s for s in f["frame_id"][()]]
                 shapes = (f["rgb"].shape, f["depth"].shape)
-                self._sums = {k: [_str(x) for x in f[f"{k}_sha256"][()]] for k in ("rgb", "depth")}
+                keys = ("rgb", "depth", "semantic") if "semantic" in f else ("rgb", "depth")
+                self._sums = {k: [_str(x) for x in f[f"{k}_sha256"][()]] for k in keys}
                 chunks = (f["rgb"].chunks, f["depth"].chunks)
+                if "semantic" in f:
+                    shapes, chunks = shapes + (f["semantic"].shape,), chunks + (f["semantic"].chunks,)
         except OSError as e:
             raise StoreError(f"{self.path}: unreadable shard ({e})") from e
         H, W = meta.image_size
@@ -207,8 +233,11 @@ class PackedScene:
                 self.frames.append(FrameRecord.from_row(row, W, H))
             except (KeyError, ValueError, TypeError) as e:
                 raise StoreError(f"{self.path}: frames_csv line {i}: {e}") from e
-        if (ids != [r.frame_id for r in self.frames] or shapes != ((len(ids), H, W, 3), (len(ids), H, W))
-                or chunks != ((1, H, W, 3), (1, H, W))
+        n_sem = len(shapes) - 2  # 1 with a semantic array
+        if (ids != [r.frame_id for r in self.frames]
+                or shapes != ((len(ids), H, W, 3),) + ((len(ids), H, W),) * (1 + n_sem)
+                or chunks != ((1, H, W, 3),) + ((1, H, W),) * (1 + n_sem)
+                or (n_sem == 0 and any(r.semantic for r in self.frames))
                 or any(len(v) != len(ids) for v in self._sums.values())):  # fmt: skip
             raise StoreError(f"{self.path}: frame ids, array shapes, chunks or checksums disagree with "
                              "its frames_csv")  # fmt: skip
@@ -258,6 +287,12 @@ class PackedScene:
             return (raw.astype(np.float32) / np.float32(self.meta.depth_scale)).astype(np.float32)
         return raw.astype(np.float32, copy=False)
 
+    def semantic(self, frame_id: str):
+        """(H, W) uint8 class indices, None for a frame without a label."""
+        if not self.frames[self._row[frame_id]].semantic:
+            return None
+        return self._read("semantic", frame_id, self.checksum)
+
     def close(self) -> None:
         if self._f is not None and self._pid == os.getpid():
             self._f.close()
@@ -274,7 +309,7 @@ class PackedScene:
 
         problems = []
         for fid in self._row:
-            for key in ("rgb", "depth"):
+            for key in self._sums:
                 try:
                     self._read(key, fid, True)
                 except StoreError as e:

@@ -2,9 +2,10 @@
 +0.5, so a resize scales ``cx, cy`` with the image and a crop shifts them).
 
 * ``image`` is resampled with area averaging when shrinking and bilinear when enlarging.
-* ``depth`` and ``valid`` use exact nearest neighbour (pixel-centre aligned,
+* ``depth``, ``valid`` and ``semantic`` use exact nearest neighbour (pixel-centre aligned,
   ``cv2.INTER_NEAREST_EXACT``): interpolating depth would invent surfaces between a roof and
-  the street below it, and sparse depth must stay sparse.
+  the street below it, sparse depth must stay sparse, and a class index has no in-between. A
+  ``semantic`` of None (a frame without a label) stays None.
 * ``K`` follows :meth:`uavid3d.camera.Camera.resize` / :meth:`~uavid3d.camera.Camera.crop`.
 
 Each transform is ``callable(sample) -> sample`` (a new dict; arrays are not modified in place).
@@ -18,12 +19,12 @@ from ..camera import Camera
 
 __all__ = ["Compose", "Resize", "Crop", "CenterCrop", "RandomCrop", "spatial_size"]
 
-_SPATIAL = ("image", "depth", "valid")
+_SPATIAL = ("image", "depth", "valid", "semantic")
 
 
 def spatial_size(sample: dict) -> tuple[int, int]:
     """(H, W) of the sample's image/depth arrays (all must agree)."""
-    sizes = {tuple(sample[k].shape[-2:]) for k in _SPATIAL if k in sample}
+    sizes = {tuple(sample[k].shape[-2:]) for k in _SPATIAL if sample.get(k) is not None}
     if not sizes:
         raise ValueError("sample has no image, depth or valid array: its size is unknown")
     if len(sizes) > 1:
@@ -74,6 +75,8 @@ class Resize:
         if "valid" in sample:
             v = sample["valid"][0].astype(np.uint8)
             out["valid"] = cv2.resize(v, (w, h), interpolation=cv2.INTER_NEAREST_EXACT).astype(bool)[None]
+        if sample.get("semantic") is not None:
+            out["semantic"] = cv2.resize(sample["semantic"][0], (w, h), interpolation=cv2.INTER_NEAREST_EXACT)[None]
         if "K" in sample:
             out["K"] = Camera(sample["K"], W, H).resize(w, h).K.copy()
         return out
@@ -101,7 +104,7 @@ def _crop(sample, x0, y0, h, w, H, W):
         raise ValueError(f"crop ({x0}, {y0}, {h}x{w}) leaves the {H}x{W} image")
     out = dict(sample)
     for k in _SPATIAL:
-        if k in sample:
+        if sample.get(k) is not None:
             out[k] = np.ascontiguousarray(sample[k][:, y0 : y0 + h, x0 : x0 + w])
     if "K" in sample:
         out["K"] = Camera(sample["K"], W, H).crop(x0, y0, w, h).K.copy()

@@ -8,6 +8,8 @@ benchmark (see ``docs/conventions.md`` for units and frames)::
     ROOT/<scene>/rgb/<frame>.png      8-bit RGB
     ROOT/<scene>/depth/<frame>.png    uint16, metres = value / depth_scale, 0 = invalid
                                       (or depth/<frame>.npy float32 with depth_format "npy")
+    ROOT/<scene>/semantic/<frame>.png uint8 UAVid class index (:mod:`.semantic`), only for the
+                                      frames whose frames.csv ``semantic`` column is 1
     ROOT/<scene>/MANIFEST.json        sha256 of every other file of the scene, written last
 
 A scene is published when its ``MANIFEST.json`` exists: the writer puts every file in place
@@ -31,28 +33,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import Camera, pose_from_qt, qt_from_pose
-from .errors import InputError
+from ..camera import Camera, pose_from_qt, qt_from_pose
+from ..errors import InputError
+from . import semantic as _sem
 
-__all__ = [
-    "FORMAT_VERSION",
-    "FRAME_COLUMNS",
-    "StoreError",
-    "SceneMeta",
-    "FrameRecord",
-    "SceneWriter",
-    "Scene",
-    "read_scene",
-    "write_dataset_index",
-    "read_dataset",
-    "verify",
-    "atomic_write",
-    "atomic_write_bytes",
-    "atomic_write_json",
-    "sha256_file",
-    "encode_depth_png",
-    "decode_depth_png",
-]
+__all__ = ["FORMAT_VERSION", "FRAME_COLUMNS", "StoreError", "SceneMeta", "FrameRecord",
+           "SceneWriter", "Scene", "read_scene", "write_dataset_index", "read_dataset", "verify",
+           "atomic_write", "atomic_write_bytes", "atomic_write_json", "sha256_file",
+           "encode_depth_png", "decode_depth_png", "semantic"]  # fmt: skip
 
 FORMAT_VERSION = "1.0"
 DEFAULT_DEPTH_SCALE = 64.0
@@ -176,9 +164,12 @@ class SceneMeta:
     depth_scale: float = DEFAULT_DEPTH_SCALE
     sources: dict = field(default_factory=dict)
     extra: dict = field(default_factory=dict)
+    semantic: dict | None = None  # classes and palette of the label files (scenes with labels)
 
     def to_json(self) -> dict:
         d = asdict(self)
+        if d["semantic"] is None:  # scenes without labels keep their scene.json as it was
+            del d["semantic"]
         d["global_shift"] = [float(v) for v in self.global_shift]
         d["depth_range"] = [float(v) for v in self.depth_range]
         d["image_size"] = [int(v) for v in self.image_size]
@@ -207,7 +198,8 @@ class SceneMeta:
 
 @dataclass
 class FrameRecord:
-    """One row of ``frames.csv``."""
+    """One row of ``frames.csv``. ``semantic``: the frame has a label file (the ``semantic``
+    column, written only by scenes where some frame has one)."""
 
     frame_id: str
     sequence: str
@@ -216,19 +208,20 @@ class FrameRecord:
     camera: Camera
     cam_from_world: np.ndarray
     agl_m: float = float("nan")
+    semantic: bool = False
 
     @staticmethod
     def make_id(sequence: str, index: int) -> str:
         return f"{sequence}_{int(index):06d}"
 
-    def row(self) -> list[str]:
+    def row(self, semantic_column: bool = False) -> list[str]:
         if self.kind not in FRAME_KINDS:
             raise ValueError(f"frame kind must be one of {FRAME_KINDS}, got {self.kind!r}")
         q, t = qt_from_pose(self.cam_from_world)
         vals = [*self.camera.params(), *q, *t, self.agl_m]
         return [self.frame_id, self.sequence, str(int(self.index)), self.kind] + [
             repr(float(v)) for v in vals
-        ]
+        ] + (["1" if self.semantic else "0"] if semantic_column else [])
 
     @classmethod
     def from_row(cls, row: dict, width: int, height: int) -> FrameRecord:
@@ -236,7 +229,7 @@ class FrameRecord:
         cam = Camera.from_params(f["fx"], f["fy"], f["cx"], f["cy"], width, height)
         T = pose_from_qt([f["qw"], f["qx"], f["qy"], f["qz"]], [f["tx"], f["ty"], f["tz"]])
         return cls(row["frame_id"], row["sequence"], int(row["index"]), row["kind"], cam, T,
-                   f["agl_m"])  # fmt: skip
+                   f["agl_m"], row.get(_sem.COLUMN) == "1")  # fmt: skip
 
 
 # -- writing -----------------------------------------------------------------------------------
@@ -267,8 +260,10 @@ class SceneWriter:
         ext = "npy" if self.meta.depth_format == "npy" else "png"
         return f"depth/{frame_id}.{ext}"
 
-    def add_frame(self, record: FrameRecord, rgb: np.ndarray | None, depth: np.ndarray | None):
-        """Write a frame's RGB and depth (either may be None when only the record is wanted)."""
+    def add_frame(self, record: FrameRecord, rgb: np.ndarray | None, depth: np.ndarray | None,
+                  semantic: np.ndarray | None = None):  # fmt: skip
+        """Write a frame's RGB, depth and class-index labels (each may be None: not written
+        here; a record whose ``semantic`` is set has its label file written by the caller)."""
         H, W = self.meta.image_size
         if (record.camera.height, record.camera.width) != (H, W):
             raise ValueError(
@@ -289,6 +284,11 @@ class SceneWriter:
                 atomic_write_bytes(path, buf.getvalue())
             else:
                 atomic_write_bytes(path, encode_depth_png(depth, self.meta.depth_scale))
+        if semantic is not None:
+            if semantic.shape != (H, W):
+                raise ValueError(f"frame {record.frame_id}: labels are {semantic.shape}, not {(H, W)}")
+            atomic_write_bytes(self.dir / f"{_sem.FOLDER}/{record.frame_id}.png", _sem.encode_png(semantic))
+            record.semantic = True
         self.records.append(record)
 
     def add_file(self, relpath: str, data: bytes) -> Path:
@@ -302,11 +302,14 @@ class SceneWriter:
         ids = [r.frame_id for r in self.records]
         if len(set(ids)) != len(ids):
             raise ValueError(f"scene {self.meta.scene_id}: duplicate frame ids")
+        n_sem = sum(r.semantic for r in self.records)
+        if n_sem:
+            self.meta.semantic = _sem.info(n_sem)
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(FRAME_COLUMNS)
+        w.writerow(FRAME_COLUMNS + ((_sem.COLUMN,) if n_sem else ()))
         for r in self.records:
-            w.writerow(r.row())
+            w.writerow(r.row(semantic_column=bool(n_sem)))
         atomic_write_bytes(self.dir / "frames.csv", buf.getvalue().encode())
         atomic_write_json(self.dir / "scene.json", self.meta.to_json())
         return write_manifest(self.dir)
@@ -386,6 +389,19 @@ class Scene:
         if d.shape != tuple(self.meta.image_size):
             raise StoreError(f"{p}: depth is {d.shape}, scene image size is {self.meta.image_size}")
         return d.astype(np.float32, copy=False)
+
+    def semantic_path(self, frame_id: str) -> Path:
+        return self.dir / f"{_sem.FOLDER}/{frame_id}.png"
+
+    def load_semantic(self, frame_id: str) -> np.ndarray | None:
+        """(H, W) uint8 class indices (:mod:`uavid3d.store.semantic`), None for a frame without
+        a label."""
+        if not self.frame(frame_id).semantic:
+            return None
+        p = self.semantic_path(frame_id)
+        if not p.exists():
+            raise StoreError(f"{p}: missing label file (frames.csv marks the frame as labelled)")
+        return _sem.decode_png(p, self.meta.image_size)
 
 
 def read_scene(scene_dir: str | os.PathLike, *, check: bool = False) -> Scene:
@@ -467,4 +483,4 @@ def verify(path: str | os.PathLike) -> list[str]:
         rel = p.relative_to(path).as_posix()
         if p.is_file() and rel != "MANIFEST.json" and rel not in files and not p.name.startswith("."):
             problems.append(f"{p}: not in the manifest")
-    return problems
+    return problems + _sem.verify_scene(path, files)
