@@ -2,8 +2,10 @@
 # `scaling` names methods from `methods`; each runs with exactly the parameters below and a
 # calibration the benchmark computes on the submission's own `calibration_split` predictions
 # (never the submitter's). Metrics, depth range, resize, clamp and disparity policy are those of
-# docs/protocol.md. Changing anything here (a method, a parameter, a split) changes `version`.
-version: '1.0'
+# docs/protocol.md. Changing anything here (a method, a parameter, a split) changes `version`
+# (1.1: `tandepth` and `camera-height` are the paper's configurations, full-resolution CSF
+# without detrending; protocol 1.0's meanings are `tandepth-detrend` / `camera-height-detrend`).
+version: '1.1'
 document: docs/protocol.md
 calibration_split: val
 score_split: test
@@ -12,7 +14,55 @@ methods:
   reference-lsq: {}
   reference-median: {}
   fixed: {}
+  # The paper's configurations (docs/protocol.md, "Scaling methods"); the variants beyond
+  # the paper carry their own names.
   camera-height:
+    csf:
+      cloth_resolution: 1.5
+      class_threshold: 0.5
+      rigidness: 1
+      time_step: 0.65
+      iterations: 500
+      slope_smooth: true
+      central_rows: 35
+      size: null
+      max_range_factor: 8.0
+      range_margin: 2.0
+      trim_quantile: 0.002
+      trim_pad: 0.05
+      max_cloth_nodes: 2000000
+      threads: 1
+      detrend: none
+      detrend_bin_m: 10.0
+    use_csf: true
+    use_normals: true
+    max_normal_angle: 25.0
+    min_pixels: 50
+    fallback: fixed
+  camera-height-fast:
+    csf:
+      cloth_resolution: 1.5
+      class_threshold: 0.5
+      rigidness: 1
+      time_step: 0.65
+      iterations: 500
+      slope_smooth: true
+      central_rows: 35
+      size: [64, 128]
+      max_range_factor: 8.0
+      range_margin: 2.0
+      trim_quantile: 0.002
+      trim_pad: 0.05
+      max_cloth_nodes: 2000000
+      threads: 1
+      detrend: none
+      detrend_bin_m: 10.0
+    use_csf: true
+    use_normals: true
+    max_normal_angle: 25.0
+    min_pixels: 50
+    fallback: fixed
+  camera-height-detrend:
     csf:
       cloth_resolution: 1.5
       class_threshold: 0.5
@@ -36,6 +86,52 @@ methods:
     min_pixels: 50
     fallback: fixed
   tandepth:
+    csf:
+      cloth_resolution: 1.5
+      class_threshold: 0.5
+      rigidness: 1
+      time_step: 0.65
+      iterations: 500
+      slope_smooth: true
+      central_rows: 35
+      size: null
+      max_range_factor: 8.0
+      range_margin: 2.0
+      trim_quantile: 0.002
+      trim_pad: 0.05
+      max_cloth_nodes: 2000000
+      threads: 1
+      detrend: none
+      detrend_bin_m: 10.0
+    use_csf: true
+    min_anchors: 10
+    window: [5, 7]
+    rel_threshold: 0.04
+    fallback: camera-height
+  tandepth-fast:
+    csf:
+      cloth_resolution: 1.5
+      class_threshold: 0.5
+      rigidness: 1
+      time_step: 0.65
+      iterations: 500
+      slope_smooth: true
+      central_rows: 35
+      size: [64, 128]
+      max_range_factor: 8.0
+      range_margin: 2.0
+      trim_quantile: 0.002
+      trim_pad: 0.05
+      max_cloth_nodes: 2000000
+      threads: 1
+      detrend: none
+      detrend_bin_m: 10.0
+    use_csf: true
+    min_anchors: 10
+    window: [5, 7]
+    rel_threshold: 0.04
+    fallback: camera-height
+  tandepth-detrend:
     csf:
       cloth_resolution: 1.5
       class_threshold: 0.5
@@ -96,14 +192,14 @@ methods:
         iterations: 500
         slope_smooth: true
         central_rows: 35
-        size: [64, 128]
+        size: null
         max_range_factor: 8.0
         range_margin: 2.0
         trim_quantile: 0.002
         trim_pad: 0.05
         max_cloth_nodes: 2000000
         threads: 1
-        detrend: quadratic
+        detrend: none
         detrend_bin_m: 10.0
       use_csf: true
       min_anchors: 10
@@ -113,3 +209,24 @@ methods:
     alpha: 0.5
     alpha_fallback: 0.1
     max_gap: 5
+  flow-triangulation:
+    offsets: [1, -1]
+    preset: medium
+    fb_tol_px: 1.0
+    min_parallax_deg: 0.5
+    max_reproj_px: 1.0
+    min_coverage: 0.01
+  tandepth-flow:
+    offsets: [1, -1]
+    preset: medium
+    fb_tol_px: 1.0
+    min_parallax_deg: 0.5
+    max_reproj_px: 1.0
+    min_coverage: 0.01
+    csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
+      iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
+      range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
+      threads: 1, detrend: none, detrend_bin_m: 10.0}
+    use_csf: true
+    min_anchors: 10
+    fallback: camera-height

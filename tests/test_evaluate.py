@@ -81,13 +81,18 @@ def dataset(tmp_path_factory):
     return root, pred_dir
 
 
-def test_calibrate_is_the_median_of_per_frame_fits(dataset, tmp_path):
+def test_calibrate_is_the_pair_of_the_median_scale_frame(dataset, tmp_path):
     root, pred = dataset
     rec = calmod.calibrate(root, pred, tmp_path / "calib.json", scenes=["flat"])
+    # 4 exact warps: the lower median scale is frame 1's, and the pair is frame 1's own.
+    s1, t1 = frame_scales(1)
+    assert rec["statistic"] == "median-frame" and rec["candidates"]["median-frame"]["frame"].endswith("_000001")
+    assert rec["scale"] == pytest.approx(s1, rel=1e-5) and rec["shift"] == pytest.approx(t1, rel=1e-4)
     S = [frame_scales(i)[0] for i in range(4)]
     T = [frame_scales(i)[1] for i in range(4)]
-    assert rec["scale"] == pytest.approx(np.median(S), rel=1e-5)
-    assert rec["shift"] == pytest.approx(np.median(T), rel=1e-4)
+    sep = rec["candidates"]["median-separate"]
+    assert sep["scale"] == pytest.approx(np.median(S), rel=1e-5)
+    assert sep["shift"] == pytest.approx(np.median(T), rel=1e-4)
     assert rec["n_frames"] == 4 and json.loads((tmp_path / "calib.json").read_text())["format"]
 
 

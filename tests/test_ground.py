@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 
 from uavid3d.camera import Camera, look_at, pose_angles
 from uavid3d.ground import (
+    CSF_DETREND,
+    CSF_FAST,
     CSFParams,
     GroundError,
     csf_ground_mask,
@@ -87,9 +89,8 @@ def urban():
 def test_csf_mask_vs_known_ground(urban, capfd, tmp_path, monkeypatch):
     T, depth, ground, rel = urban
     monkeypatch.chdir(tmp_path)
-    small = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR)
-    full = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR,
-                           params=CSFParams(size=None))  # fmt: skip
+    small = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=CSF_FAST)
+    full = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR)  # the paper's: full res
     out = capfd.readouterr()
     assert "[0]" not in out.out and "Configuring" not in out.out  # C++ progress silenced
     assert os.listdir(tmp_path) == []  # no cloth_nodes.txt
@@ -104,15 +105,15 @@ def test_csf_mask_vs_known_ground(urban, capfd, tmp_path, monkeypatch):
 def test_csf_rough_scale_errors_are_absorbed_by_cf(urban):
     T, depth, ground, rel = urban
     # A calibration 40 % off in scale: cf puts the cloud back to metres, the mask holds.
-    r = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR * 1.4, t_bar=T_BAR * 1.4)
+    r = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR * 1.4, t_bar=T_BAR * 1.4, params=CSF_FAST)
     assert r.cf == pytest.approx(1.4, rel=0.05)
     assert iou(r.mask, ground) > 0.95
 
 
 def test_csf_deterministic_and_guarded(urban):
     T, depth, ground, rel = urban
-    a = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR)
-    b = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR)
+    a = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=CSF_FAST)
+    b = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=CSF_FAST)
     np.testing.assert_array_equal(a.mask, b.mask)
     # Sky at the top (disparity ~0 -> km-far rough depth) and a few wild outliers.
     bad = rel.copy()
@@ -120,7 +121,7 @@ def test_csf_deterministic_and_guarded(urban):
     rng = np.random.default_rng(0)
     idx = rng.integers(0, bad.size, 200)
     bad.flat[idx] = bad.flat[idx] * rng.choice([1e-3, 50.0], 200)
-    g = csf_ground_mask(bad, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR)
+    g = csf_ground_mask(bad, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=CSF_FAST)
     assert g.cloth_shape[0] * g.cloth_shape[1] < 2 * a.cloth_shape[0] * a.cloth_shape[1]
     assert g.n_dropped > 0
     keep = np.ones_like(ground)
@@ -149,8 +150,8 @@ def test_csf_openmp_runtime_is_limited_to_the_requested_threads():
 
 
 def test_detrending_lets_csf_work_on_a_hillside():
-    # Official CSF on inclined ground loses most of it (see detrend_terrain); the quadratic
-    # trend of the lower envelope is removed first by default.
+    # Official CSF on inclined ground loses most of it (see detrend_terrain); CSF_DETREND
+    # (tandepth-detrend) removes the quadratic trend of the lower envelope first. Both at 64x128.
     cam = Camera.from_fov(72, 512, 256)
     T = pose(45.0, heading=15.0, h=45.0)
     scene = city(2, n=60, extent=150, slope=(-0.22, 0.0))
@@ -158,8 +159,8 @@ def test_detrending_lets_csf_work_on_a_hillside():
     rel = ssi_prediction(depth, scale=S_BAR, shift=T_BAR)
     agl = 45.0 - float(scene.ground_z(0.0, 0.0))
     plain = csf_ground_mask(rel, cam, T, agl, s_bar=S_BAR, t_bar=T_BAR,
-                            params=CSFParams(detrend="none"))  # fmt: skip
-    fixed = csf_ground_mask(rel, cam, T, agl, s_bar=S_BAR, t_bar=T_BAR)
+                            params=CSF_FAST)  # fmt: skip
+    fixed = csf_ground_mask(rel, cam, T, agl, s_bar=S_BAR, t_bar=T_BAR, params=CSF_DETREND)
     print(
         f"hillside CSF IoU: paper (no detrend) {iou(plain.mask, ground):.3f}, "
         f"detrended {iou(fixed.mask, ground):.3f}"
@@ -196,5 +197,5 @@ def test_normals_select_horizontal_surfaces(urban):
     # Every true ground pixel away from box edges is horizontal.
     assert (m & ground).sum() / ground.sum() > 0.9
     # Box walls are vertical: the normal mask and CSF together give the ground.
-    s = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR)
+    s = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=CSF_FAST)
     assert iou(m & s.mask, ground) > 0.9

@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from uavid3d import PROTOCOL_VERSION
 from uavid3d.bench.leaderboard import (
     PAPER_NOTE,
     add_entry,
@@ -178,7 +179,7 @@ def test_add_evaluate_output_then_render(tmp_path):
     dst = add_entry(out, lb, model="Depth Anything (simulated)", board="synthetic")
     e = json.loads(dst.read_text())
     assert e["source"] == "uavid3d" and e["command"] == "uavid3d evaluate --data gt"
-    assert e["protocol_version"] == "1.0" and e["uavid3d_version"] and e["date"]
+    assert e["protocol_version"] == PROTOCOL_VERSION and e["uavid3d_version"] and e["date"]
     assert {(r["scene"], r["scaling"]) for r in e["results"]} == {
         (s, m) for s in ("alpha", "beta") for m in ("reference-lsq", "reference-median")}
     assert all(r["n_frames"] == 2 and r["n_failed"] == 0 for r in e["results"])

@@ -18,6 +18,7 @@ import yaml
 pytest.importorskip("transformers")
 pytest.importorskip("torch")
 
+from uavid3d import PROTOCOL_VERSION  # noqa: E402
 from uavid3d.cli import main  # noqa: E402
 from uavid3d.store import read_scene  # noqa: E402
 
@@ -105,7 +106,7 @@ def test_depth_anything_submission_validates_scores_and_matches(gt, da_model, tm
     assert s["kind"] == "relative-disparity" and (s["device"], s["precision"]) == ("cpu", "fp32")
     assert sorted(p.parent.name for p in sub.glob("*/*.npy")) == ["alpha"] * 2 + ["beta"] * 2
     meta = yaml.safe_load((sub / "submission.yaml").read_text())
-    assert meta["prediction_kind"] == "relative-disparity" and meta["protocol_version"] == "1.0"
+    assert meta["prediction_kind"] == "relative-disparity" and meta["protocol_version"] == PROTOCOL_VERSION
     assert meta["model_revision"].startswith("sha256:")
     assert (meta["device"], meta["precision"]) == ("cpu", "fp32")
     assert main(["submit", "validate", str(sub), "--data", str(gt)]) == 0

@@ -2,7 +2,8 @@
 ("Adapted Cloth Simulation Filter for Scale-invariant Ground Segmentation", Algorithm 1 CSF),
 surface normals, and the flat-ground disparity ``h*`` of the camera-height method.
 
-Adapted CSF, step by step (parameters carry the paper's values as defaults):
+Adapted CSF, step by step (the defaults of :class:`CSFParams` are the paper's configuration,
+the one ``tandepth`` and ``camera-height`` run):
 
 1. rough metric disparity ``s_bar * rel + t_bar`` with the fixed pair calibrated on validation
    data (``uavid3d calibrate``);
@@ -16,13 +17,16 @@ Adapted CSF, step by step (parameters carry the paper's values as defaults):
    paper's ``1.5/cf`` and ``0.5/cf`` on the unscaled one, with one difference that is on
    purpose: CSF has absolute constants inside (a 0.3 smoothing threshold for the slope
    post-processing, the cloth's start height), which only mean what they were tuned for in
-   metres, so the cloud is scaled rather than the parameters; rigidness 1 (paper).
+   metres, so the cloud is scaled rather than the parameters; rigidness 1 (paper). CSF runs on
+   the full-resolution depth map (paper, main results) and without detrending (paper).
 
-Beyond the paper: CSF runs on a downsampled depth map (the Discussion's speed-up, default
-64x128) and its mask is brought back to full size (nearest); far points (sky, horizon) and
-outliers that would inflate CSF's bounding box -- and with it the cloth it allocates -- are
-dropped first; stdout of the C++ code is silenced at the file-descriptor level; CSF runs on one
-OpenMP thread, which makes it deterministic; ``cloth_nodes.txt`` is never written.
+Beyond the paper, as options (off in the defaults except the guards): CSF on a downsampled
+depth map (``size``, the Discussion's speed-up, 64x128 in ``tandepth-fast``), its mask brought
+back to full size (nearest); removing the terrain's trend before CSF (``detrend``, in
+``tandepth-detrend``). Always, and not in the paper: far points (sky, horizon) and outliers that
+would inflate CSF's bounding box -- and with it the cloth it allocates -- are dropped first;
+stdout of the C++ code is silenced at the file-descriptor level; CSF runs on one OpenMP thread,
+which makes it deterministic; ``cloth_nodes.txt`` is never written.
 """
 
 from __future__ import annotations
@@ -41,6 +45,8 @@ from .errors import UavidError
 
 __all__ = [
     "CSFParams",
+    "CSF_FAST",
+    "CSF_DETREND",
     "GroundResult",
     "GroundError",
     "flat_ground_disparity",
@@ -87,13 +93,18 @@ def flat_ground_disparity(camera: Camera, cam_from_world, agl: float, rows: slic
 
 @dataclass(frozen=True)
 class CSFParams:
-    """Parameters of the adapted CSF. Defaults are the paper's (cloth resolution 1.5 and class
-    threshold 0.5 after the cf correction, rigidness 1, central 35 rows); for cluttered urban
-    scenes the paper used 0.5 and 1.25 on UAVid Germany.
+    """Parameters of the adapted CSF. The defaults are the paper's configuration where the paper
+    states one: cloth resolution 1.5 and class threshold 0.5 after the cf correction (section
+    "Adapted Cloth Simulation Filter"; it used 0.5 and 1.25 on the cluttered UAVid Germany),
+    rigidness 1 (section "Method Parameters"), the central 35 rows for cf, CSF on the full
+    resolution depth map (main results; 64x128 is the Discussion's speed-up), no detrending.
+    The paper is silent on ``time_step``, ``iterations`` and ``slope_smooth``: the defaults
+    are those of the official CSF Python module it used (0.65, 500, on). The guards
+    (``max_range_factor`` ... ``threads``) are not in the paper (see the module docstring).
 
     Args:
-        size: (H, W) at which CSF runs; None = the full input resolution (paper). Default
-            (64, 128), the Discussion's speed-up.
+        size: (H, W) at which CSF runs; None = the full input resolution (paper, default);
+            (64, 128) in ``tandepth-fast`` (:data:`CSF_FAST`).
         slope_smooth: CSF's post-processing of steep slopes (CSF's own default: on).
         max_range_factor: drop points farther than this times the expected central distance
             (sky, horizon, far background: they add nothing to the ground mask in range and
@@ -105,8 +116,8 @@ class CSFParams:
         max_cloth_nodes: refuse (GroundError) a cloth larger than this, instead of letting CSF
             allocate gigabytes or crash.
         threads: OpenMP threads of CSF; 1 makes it deterministic.
-        detrend: remove the terrain's quadratic ("quadratic", default) or plane ("plane")
-            trend before CSF, or not ("none", the paper); see :func:`detrend_terrain`.
+        detrend: remove the terrain's quadratic ("quadratic") or plane ("plane") trend before
+            CSF, or not ("none", the paper, default); see :func:`detrend_terrain`.
     """
 
     cloth_resolution: float = 1.5
@@ -116,15 +127,23 @@ class CSFParams:
     iterations: int = 500
     slope_smooth: bool = True
     central_rows: int = 35
-    size: tuple[int, int] | None = (64, 128)
+    size: tuple[int, int] | None = None
     max_range_factor: float = 8.0
     range_margin: float = 2.0
     trim_quantile: float = 0.002
     trim_pad: float = 0.05
     max_cloth_nodes: int = 2_000_000
     threads: int = 1
-    detrend: str = "quadratic"
+    detrend: str = "none"
     detrend_bin_m: float = 10.0
+
+
+# The configurations beyond the paper that have their own method names (docs/protocol.md):
+# CSF at 64x128 (the paper's Discussion speed-up; ``tandepth-fast``, ``camera-height-fast``) and
+# that plus a quadratic detrend (``tandepth-detrend``, ``camera-height-detrend``,
+# ``tandepth-robust``; the defaults of protocol 1.0).
+CSF_FAST = CSFParams(size=(64, 128))
+CSF_DETREND = CSFParams(size=(64, 128), detrend="quadratic")
 
 
 @dataclass

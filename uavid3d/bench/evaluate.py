@@ -240,7 +240,8 @@ def _score_frame(run: _Run, item: FrameItem, built, *, kind: str, agl_source: st
     agl = rec.agl_m if agl_source == "frames" else float("nan")
     frame = Frame(rec.camera, rec.cam_from_world, agl=agl, depth_range=(lo, hi),
                   gt_depth=item.gt, tiles=run.tiles.get(sc.scene_id), frame_id=rec.frame_id,
-                  sequence=rec.sequence, index=rec.index, kind=kind)  # fmt: skip
+                  sequence=rec.sequence, index=rec.index, kind=kind, views=sc,
+                  semantic=sc.load_semantic(rec.frame_id))  # fmt: skip
     for label, m in built:
         row = _score_method(run, label, m, item, frame)
         run.rows.append(row)

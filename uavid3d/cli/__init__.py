@@ -76,6 +76,14 @@ def main(argv: list[str] | None = None) -> int:
     except UavidError as e:  # the work failed (e.g. SfM found no model): one line, exit 1
         print(f"uavid3d {args.command}: failed: {e}", file=sys.stderr)
         return EXIT_FAILED
+    except OSError as e:
+        # A path the user gave that cannot be read or written (read-only, a folder, missing,
+        # no permission) is bad input. An OSError without a file name is not about a user's
+        # path: a bug or the machine, so its traceback stays.
+        if e.filename is None:
+            raise
+        print(f"uavid3d {args.command}: error: {e.filename}: {e.strerror or e}", file=sys.stderr)
+        return EXIT_USAGE
     finally:
         undo()
 

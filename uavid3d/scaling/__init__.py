@@ -6,8 +6,11 @@
 >>> res.depth, res.scale, res.shift, res.n_anchors, res.fallback                          # doctest: +SKIP
 
 Methods: ``reference-median``, ``reference-lsq`` (offline, need GT), ``none`` (metric
-predictions as they are), ``fixed``, ``camera-height``, ``tandepth``, ``tandepth-robust``,
-``temporal`` / ``tandepth-temporal``.
+predictions as they are), ``fixed``, ``camera-height`` and ``tandepth`` (the paper's
+configurations), the variants beyond the paper ``camera-height-fast``, ``camera-height-detrend``,
+``tandepth-fast``, ``tandepth-detrend``, ``tandepth-robust`` (docs/protocol.md says what each
+changes), ``temporal`` / ``tandepth-temporal``, and the optical-flow baseline of Table II
+``flow-triangulation`` / ``tandepth-flow`` (flow depth with the metric poses).
 What the benchmark needs to know about each (offline or online, needs GDEM tiles, needs a
 calibration, its fallback) lives on the method class: ``method_info(name)``,
 ``list_methods(offline=...)``, ``is_offline(spec)``.

@@ -22,6 +22,7 @@ from ..errors import InputError
 
 __all__ = [
     "Frame",
+    "semantic_ground",
     "ScaleResult",
     "Method",
     "Calibration",
@@ -60,6 +61,14 @@ class Frame:
         frame_id, sequence, index: identity and order (temporal smoothing).
         kind: what ``rel`` is (``PRED_KINDS``).
         cache: per-frame memo shared by methods (the CSF mask is computed once per frame).
+        views: the frame's scene for multi-view methods (``flow-triangulation``): an object
+            with ``frames`` (records with ``frame_id``, ``sequence``, ``index``, ``camera``,
+            ``cam_from_world``) and ``load_rgb(frame_id)``, e.g. a ``uavid3d.store.Scene``;
+            online methods read only those two. None: single-image only.
+        semantic: (H, W) uint8 UAVid class indices of the frame (``uavid3d.store.semantic``:
+            0 clutter, 1 building, 2 road, 3 tree, 4 low vegetation, 5 moving car, 6 static
+            car, 7 human; 255 no label), at the GT size; None when the frame has no label.
+            :func:`semantic_ground` gives the paper's ground classes (road + low vegetation).
     """
 
     camera: Camera
@@ -73,6 +82,16 @@ class Frame:
     index: int = 0
     kind: str = "relative-disparity"
     cache: dict = field(default_factory=dict, repr=False, compare=False)
+    views: object | None = field(default=None, repr=False, compare=False)
+    semantic: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+
+def semantic_ground(semantic: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the ground classes of a :attr:`Frame.semantic` map (road, low vegetation;
+    the paper's Table III). Pixels without a label (255) are not ground."""
+    from ..store.semantic import ground_mask
+
+    return ground_mask(semantic)
 
 
 @dataclass
@@ -235,7 +254,7 @@ def register_method(cls):
 
 def _load_all():
     # Importing the method modules registers them.
-    from . import camera_height, fixed, none, reference, tandepth, temporal  # noqa: F401
+    from . import camera_height, fixed, flow, none, reference, tandepth, temporal  # noqa: F401
 
 
 @dataclass(frozen=True)

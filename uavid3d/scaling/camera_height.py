@@ -14,7 +14,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..ground import GroundError, flat_ground_disparity, normals_ground_mask
+from ..ground import (
+    CSF_DETREND,
+    CSF_FAST,
+    CSFParams,
+    GroundError,
+    flat_ground_disparity,
+    normals_ground_mask,
+)
 from .base import (
     Frame,
     Method,
@@ -57,10 +64,16 @@ class _Fallback:
 @register_method
 @dataclass
 class CameraHeight(_Fallback, Method):
-    """Parameters: ``calibration`` (rough scaling of the CSF), ``csf`` (CSFParams or dict),
+    """The paper's configuration: normals on every pixel (full resolution) and the adapted CSF
+    at full resolution without detrending (the paper's CSFParams defaults), least squares of
+    the relative disparity against ``h*``, fallback ``fixed``.
+
+    Parameters: ``calibration`` (rough scaling of the CSF), ``csf`` (CSFParams, or a dict of
+    overrides of ``csf_default``; its ``size`` is also where the normals are computed),
     ``use_csf``/``use_normals``, ``max_normal_angle`` (deg), ``min_pixels``, ``fallback``."""
 
     name = "camera-height"
+    csf_default = CSFParams()  # a class attribute, not a parameter: the variants' differ
     needs_calibration = True
     calibration: object = None
     csf: object = None
@@ -72,7 +85,7 @@ class CameraHeight(_Fallback, Method):
 
     def __post_init__(self):
         self.calibration = load_calibration(self.calibration)
-        self.csf = as_csf_params(self.csf)
+        self.csf = as_csf_params(self.csf, self.csf_default)
 
     def ground(self, x, frame: Frame, agl: float) -> np.ndarray:
         """Ground pixels: normals (on the rough metric depth) and CSF, as configured."""
@@ -105,3 +118,29 @@ class CameraHeight(_Fallback, Method):
             return self._fallback_result(rel, frame, f"camera-height fit: {e}")
         return ScaleResult(aligned_to_depth(s * x + t, frame.depth_range[1]), s, t, n,
                            method=self.name, info={"agl": agl})  # fmt: skip
+
+
+@register_method
+@dataclass
+class CameraHeightFast(CameraHeight):
+    """``camera-height`` with CSF and the normals on the depth map downsampled to 64x128 (the
+    paper's Discussion speed-up, applied to both; the normals' area average also smooths the
+    prediction's pixel noise) and the masks brought back to full size. Synthetic Table I
+    (docs/protocol.md): AbsRel within 0.0004 of ``camera-height`` on
+    flat-urban and hilly-mixed, hilly-lake a/b -0.0015 / +0.0017."""
+
+    name = "camera-height-fast"
+    csf_default = CSF_FAST
+
+
+@register_method
+@dataclass
+class CameraHeightDetrend(CameraHeight):
+    """``camera-height-fast`` plus the quadratic detrend before CSF (not in the paper): what
+    ``camera-height`` meant in protocol 1.0. Synthetic Table I (docs/protocol.md):
+    AbsRel within 0.0004 of ``camera-height`` on
+    flat-urban and hilly-mixed, hilly-lake a/b -0.083 / -0.012 (0.272 / 0.200 instead of
+    0.355 / 0.211)."""
+
+    name = "camera-height-detrend"
+    csf_default = CSF_DETREND

@@ -19,11 +19,13 @@ class FitError(Exception):
     """The fit gave no usable (s, t): too few points, degenerate, or s <= 0."""
 
 
-def as_csf_params(p) -> CSFParams:
-    """CSFParams from None, a dict (e.g. from ``csf.size=null`` on the command line) or
-    CSFParams. ``size`` may be "full"/None for the paper's full-resolution CSF."""
+def as_csf_params(p, base: CSFParams | None = None) -> CSFParams:
+    """CSFParams from None (``base``, default the paper's :class:`CSFParams`), a dict of
+    overrides of ``base`` (e.g. from ``csf.size=null`` on the command line) or CSFParams.
+    ``size`` may be "full"/None for the paper's full-resolution CSF."""
+    base = base if base is not None else CSFParams()
     if p is None:
-        return CSFParams()
+        return base
     if isinstance(p, CSFParams):
         return p
     d = dict(p)
@@ -36,7 +38,7 @@ def as_csf_params(p) -> CSFParams:
         from ..errors import InputError
 
         raise InputError(f"unknown CSF parameter(s) {sorted(bad)}; known: {sorted(known)}")
-    return CSFParams(**d)
+    return dataclasses.replace(base, **d)
 
 
 def csf_mask(x: np.ndarray, frame: Frame, agl: float, calibration: Calibration,

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..ground import GroundError
+from ..ground import CSF_DETREND, CSF_FAST, CSFParams, GroundError
 from ..project import project_points
 from .base import (
     Frame,
@@ -61,11 +61,17 @@ class Anchors:
 @register_method
 @dataclass
 class TanDepth(_Fallback, Method):
-    """Parameters: ``calibration`` (CSF rough scaling), ``csf`` (CSFParams/dict), ``use_csf``,
+    """The paper's configuration: adapted CSF at full resolution without detrending (the
+    paper's :class:`~uavid3d.ground.CSFParams` defaults), occlusion window (5, 7) and 0.04,
+    least squares in disparity space (paper Eq. 4), fallback ``camera-height``.
+
+    Parameters: ``calibration`` (CSF rough scaling), ``csf`` (CSFParams, or a dict of
+    overrides of the method's own CSF defaults ``csf_default``), ``use_csf``,
     ``min_anchors``, ``window``/``rel_threshold`` (occlusion test of the projector, paper
-    (5, 7) and 0.04), ``fallback`` (a method name or None)."""
+    (5, 7) and 0.04), ``fallback`` (a method name or None; it gets this method's ``csf``)."""
 
     name = "tandepth"
+    csf_default = CSFParams()  # a class attribute, not a parameter: the variants' differ
     needs_tiles = True
     needs_calibration = True
     calibration: object = None
@@ -78,7 +84,7 @@ class TanDepth(_Fallback, Method):
 
     def __post_init__(self):
         self.calibration = load_calibration(self.calibration)
-        self.csf = as_csf_params(self.csf)
+        self.csf = as_csf_params(self.csf, self.csf_default)
         self.window = tuple(self.window) if self.window is not None else None
 
     def anchors(self, x, frame: Frame) -> Anchors:
@@ -131,6 +137,35 @@ class TanDepth(_Fallback, Method):
                            info=a.info)  # fmt: skip
 
 
+
+@register_method
+@dataclass
+class TanDepthFast(TanDepth):
+    """``tandepth`` with CSF on the depth map downsampled to 64x128 (area average) and its mask
+    brought back to full size (nearest): the paper's Discussion speed-up ("CSF Speed-up"; there
+    253 -> 90 ms, SqRel +0.004, RMSE +0.035 on Oveselu). The only difference from the paper's
+    configuration. Synthetic Table I (docs/protocol.md): AbsRel within 0.0001 of ``tandepth`` on
+    flat-urban and hilly-mixed, hilly-lake a/b +0.0046 / -0.0014 (0.0887 / 0.0467)."""
+
+    name = "tandepth-fast"
+    csf_default = CSF_FAST
+
+
+@register_method
+@dataclass
+class TanDepthDetrend(TanDepth):
+    """``tandepth-fast`` plus the terrain's quadratic trend removed before CSF
+    (:func:`uavid3d.ground.detrend_terrain`; not in the paper): the official CSF drops most of
+    a sloped ground (an analytic 30 % slope: the paper's CSF keeps 22 % of the ground, this
+    96 %, AbsRel 0.034 -> 0.015; tests/test_paper_configuration.py). Two differences from the
+    paper: CSF at 64x128 and the detrend; this is what ``tandepth`` meant in protocol 1.0.
+    Synthetic Table I (docs/protocol.md): AbsRel within 0.0001 of ``tandepth`` on flat-urban
+    and hilly-mixed, hilly-lake a/b -0.036 / -0.013 (0.048 / 0.035 instead of 0.084 / 0.048):
+    the hills are where the detrend matters."""
+
+    name = "tandepth-detrend"
+    csf_default = CSF_DETREND
+
 def _window_range(x: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
     """min and max of ``x`` over the k x k window around each flat pixel index (clipped at the
     border; NaN ignored), gathered only at those pixels."""
@@ -151,11 +186,15 @@ def _window_range(x: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray,
 @register_method
 @dataclass
 class TanDepthRobust(TanDepth):
-    """TanDepth with edge-rejected anchors and a Tukey fit. ``edge_tol``: largest relative
-    variation of the aligned disparity in ``edge_window`` around an anchor; ``loss``: "tukey"
-    or "huber"."""
+    """``tandepth-detrend`` (CSF at 64x128 with the quadratic detrend: its CSF is unchanged
+    since protocol 1.0) with edge-rejected anchors, a Tukey fit and the unmasked fallback
+    (module docstring). Synthetic Table I (docs/protocol.md): AbsRel within 0.0006 of
+    ``tandepth-detrend`` everywhere (hilly-lake a/b 0.050 / 0.035). ``edge_tol``: largest
+    relative variation of the aligned disparity in ``edge_window`` around an anchor; ``loss``:
+    "tukey" or "huber"."""
 
     name = "tandepth-robust"
+    csf_default = CSF_DETREND
     edge_tol: float = 0.08
     edge_window: int = 5
     loss: str = "tukey"
