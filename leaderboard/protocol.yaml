@@ -17,25 +17,13 @@ methods:
   # The paper's configurations (docs/protocol.md, "Scaling methods"); the variants beyond
   # the paper carry their own names.
   camera-height:
-    csf:
-      cloth_resolution: 1.5
-      class_threshold: 0.5
-      rigidness: 1
-      time_step: 0.65
-      iterations: 500
-      slope_smooth: true
-      central_rows: 35
-      size: null
-      max_range_factor: 8.0
-      range_margin: 2.0
-      trim_quantile: 0.002
-      trim_pad: 0.05
-      max_cloth_nodes: 2000000
-      threads: 1
-      detrend: none
-      detrend_bin_m: 10.0
+    csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
+      iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
+      range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
+      threads: 1, detrend: none, detrend_bin_m: 10.0}
     use_csf: true
     use_normals: true
+    semantic: false
     max_normal_angle: 25.0
     min_pixels: 50
     fallback: fixed
@@ -59,6 +47,7 @@ methods:
       detrend_bin_m: 10.0
     use_csf: true
     use_normals: true
+    semantic: false
     max_normal_angle: 25.0
     min_pixels: 50
     fallback: fixed
@@ -82,28 +71,17 @@ methods:
       detrend_bin_m: 10.0
     use_csf: true
     use_normals: true
+    semantic: false
     max_normal_angle: 25.0
     min_pixels: 50
     fallback: fixed
   tandepth:
-    csf:
-      cloth_resolution: 1.5
-      class_threshold: 0.5
-      rigidness: 1
-      time_step: 0.65
-      iterations: 500
-      slope_smooth: true
-      central_rows: 35
-      size: null
-      max_range_factor: 8.0
-      range_margin: 2.0
-      trim_quantile: 0.002
-      trim_pad: 0.05
-      max_cloth_nodes: 2000000
-      threads: 1
-      detrend: none
-      detrend_bin_m: 10.0
+    csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
+      iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
+      range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
+      threads: 1, detrend: none, detrend_bin_m: 10.0}
     use_csf: true
+    semantic: false
     min_anchors: 10
     window: [5, 7]
     rel_threshold: 0.04
@@ -127,6 +105,7 @@ methods:
       detrend: none
       detrend_bin_m: 10.0
     use_csf: true
+    semantic: false
     min_anchors: 10
     window: [5, 7]
     rel_threshold: 0.04
@@ -150,6 +129,7 @@ methods:
       detrend: quadratic
       detrend_bin_m: 10.0
     use_csf: true
+    semantic: false
     min_anchors: 10
     window: [5, 7]
     rel_threshold: 0.04
@@ -173,6 +153,7 @@ methods:
       detrend: quadratic
       detrend_bin_m: 10.0
     use_csf: true
+    semantic: false
     min_anchors: 10
     window: [5, 7]
     rel_threshold: 0.04
@@ -184,24 +165,12 @@ methods:
   tandepth-temporal:
     base: tandepth
     base_params:
-      csf:
-        cloth_resolution: 1.5
-        class_threshold: 0.5
-        rigidness: 1
-        time_step: 0.65
-        iterations: 500
-        slope_smooth: true
-        central_rows: 35
-        size: null
-        max_range_factor: 8.0
-        range_margin: 2.0
-        trim_quantile: 0.002
-        trim_pad: 0.05
-        max_cloth_nodes: 2000000
-        threads: 1
-        detrend: none
-        detrend_bin_m: 10.0
+      csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
+        iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
+        range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
+        threads: 1, detrend: none, detrend_bin_m: 10.0}
       use_csf: true
+      semantic: false
       min_anchors: 10
       window: [5, 7]
       rel_threshold: 0.04

@@ -209,3 +209,29 @@ def test_none_keeps_metric_predictions_and_refuses_relative_ones():
     assert np.array_equal(res.depth[1:], pred[1:]) and list(res.depth[0, :3]) == [150.0] * 3
     with pytest.raises(InputError, match="metric-depth predictions only"):
         get_method("none").recover(pred, Frame(cam, np.eye(4), kind="relative-disparity"))
+
+
+def test_semantic_ground_replaces_csf_and_labels_decide(tmp_path):
+    """Table III's semantic row: with ``semantic=True`` the ground is the frame's Road + Low
+    vegetation labels instead of CSF. Labels drawn from the renderer's exact ground mask give an
+    exact fit on a city; labels that call the roofs road pull the fit off; no labels: fallback."""
+    from uavid3d.store.semantic import CLASSES
+
+    scene = city(3, n=40, extent=150, y0=20)
+    Tw = view(h=45.0)
+    depth, ground = render(CAM, Tw, scene)
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([-300, -50], [300, 300], (200_000, 2))
+    tiles = TileStore.write(tmp_path, np.c_[xy, np.zeros(len(xy))], frame=FR)
+    rel = ssi_prediction(depth, scale=S, shift=T)
+    road, building = CLASSES.index("road"), CLASSES.index("building")
+    truth = np.where(ground, road, building).astype(np.uint8)
+    wrong = np.full(ground.shape, road, np.uint8)  # everything "road": roofs leak in
+    for name in ("tandepth", "camera-height"):
+        m = get_method(name, calibration=CAL, semantic=True)
+        good = m.recover(rel, Frame(CAM, Tw, agl=45.0, depth_range=RANGE, tiles=tiles, semantic=truth))
+        assert good.ok and good.fallback is None and max_rel_err(good, depth) < 2e-3, name
+        bad = m.recover(rel, Frame(CAM, Tw, agl=45.0, depth_range=RANGE, tiles=tiles, semantic=wrong))
+        assert bad.fallback is None and max_rel_err(bad, depth) > 3 * max_rel_err(good, depth), name
+        none = m.recover(rel, Frame(CAM, Tw, agl=45.0, depth_range=RANGE, tiles=tiles))
+        assert none.fallback is not None and "no semantic labels" in none.reason, name

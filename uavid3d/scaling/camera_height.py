@@ -34,7 +34,7 @@ from .base import (
     load_calibration,
     register_method,
 )
-from .common import FitError, as_csf_params, csf_mask, fit, in_range
+from .common import FitError, as_csf_params, csf_mask, fit, in_range, semantic_mask
 
 
 @dataclass
@@ -70,7 +70,9 @@ class CameraHeight(_Fallback, Method):
 
     Parameters: ``calibration`` (rough scaling of the CSF), ``csf`` (CSFParams, or a dict of
     overrides of ``csf_default``; its ``size`` is also where the normals are computed),
-    ``use_csf``/``use_normals``, ``max_normal_angle`` (deg), ``min_pixels``, ``fallback``."""
+    ``use_csf``/``use_normals``, ``semantic`` (the frame's semantic Road + Low vegetation in
+    place of CSF: Table III's semantic row), ``max_normal_angle`` (deg), ``min_pixels``,
+    ``fallback``."""
 
     name = "camera-height"
     csf_default = CSFParams()  # a class attribute, not a parameter: the variants' differ
@@ -79,6 +81,7 @@ class CameraHeight(_Fallback, Method):
     csf: object = None
     use_csf: bool = True
     use_normals: bool = True
+    semantic: bool = False
     max_normal_angle: float = 25.0
     min_pixels: int = 50
     fallback: str | None = "fixed"
@@ -91,7 +94,9 @@ class CameraHeight(_Fallback, Method):
         """Ground pixels: normals (on the rough metric depth) and CSF, as configured."""
         cal = self.calibration
         m = np.isfinite(x)
-        if self.use_csf:
+        if self.semantic:
+            m &= semantic_mask(frame, x.shape)
+        elif self.use_csf:
             m &= csf_mask(x, frame, agl, cal, self.csf).mask
         if self.use_normals:
             rough = cal.scale * x + cal.shift
@@ -108,7 +113,7 @@ class CameraHeight(_Fallback, Method):
         hstar = flat_ground_disparity(frame.camera, frame.cam_from_world, agl)
         try:
             g = self.ground(x, frame, agl)
-        except GroundError as e:
+        except (GroundError, FitError) as e:
             return self._fallback_result(rel, frame, f"ground segmentation failed: {e}")
         with np.errstate(divide="ignore"):
             m = g & (hstar > 0) & in_range(1.0 / hstar, frame.depth_range)

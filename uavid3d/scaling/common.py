@@ -12,7 +12,7 @@ from ..align import DegenerateFitError, lsq_scale_shift, robust_scale_shift
 from ..ground import CSFParams, GroundError, GroundResult, csf_ground_mask
 from .base import Calibration, Frame
 
-__all__ = ["as_csf_params", "csf_mask", "in_range", "fit", "FitError"]
+__all__ = ["as_csf_params", "csf_mask", "semantic_mask", "in_range", "fit", "FitError"]
 
 
 class FitError(Exception):
@@ -60,6 +60,18 @@ def csf_mask(x: np.ndarray, frame: Frame, agl: float, calibration: Calibration,
         raise
     frame.cache[key] = (x, res)
     return res
+
+
+def semantic_mask(frame: Frame, shape: tuple) -> np.ndarray:
+    """The ground of the frame's semantic labels (road + low vegetation, the paper's Table III)
+    as an (H, W) bool mask of ``shape``; a frame without labels cannot be scaled this way."""
+    from .base import semantic_ground
+
+    if frame.semantic is None:
+        raise FitError("no semantic labels for the frame")
+    if frame.semantic.shape != tuple(shape):
+        raise FitError(f"semantic labels {frame.semantic.shape} do not match the frame {tuple(shape)}")
+    return semantic_ground(frame.semantic)
 
 
 def in_range(depth, depth_range) -> np.ndarray:

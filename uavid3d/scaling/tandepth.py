@@ -39,7 +39,7 @@ from .base import (
     register_method,
 )
 from .camera_height import _Fallback
-from .common import FitError, as_csf_params, csf_mask, fit
+from .common import FitError, as_csf_params, csf_mask, fit, semantic_mask
 
 
 @dataclass
@@ -66,9 +66,11 @@ class TanDepth(_Fallback, Method):
     least squares in disparity space (paper Eq. 4), fallback ``camera-height``.
 
     Parameters: ``calibration`` (CSF rough scaling), ``csf`` (CSFParams, or a dict of
-    overrides of the method's own CSF defaults ``csf_default``), ``use_csf``,
-    ``min_anchors``, ``window``/``rel_threshold`` (occlusion test of the projector, paper
-    (5, 7) and 0.04), ``fallback`` (a method name or None; it gets this method's ``csf``)."""
+    overrides of the method's own CSF defaults ``csf_default``), ``use_csf``, ``semantic``
+    (the ground is the frame's semantic Road + Low vegetation instead of CSF: Table III's
+    semantic row; frames without labels fall back), ``min_anchors``,
+    ``window``/``rel_threshold`` (occlusion test of the projector, paper (5, 7) and 0.04),
+    ``fallback`` (a method name or None; it gets this method's ``csf``)."""
 
     name = "tandepth"
     csf_default = CSFParams()  # a class attribute, not a parameter: the variants' differ
@@ -77,6 +79,7 @@ class TanDepth(_Fallback, Method):
     calibration: object = None
     csf: object = None
     use_csf: bool = True
+    semantic: bool = False
     min_anchors: int = 10
     window: tuple = (5, 7)
     rel_threshold: float = 0.04
@@ -103,7 +106,10 @@ class TanDepth(_Fallback, Method):
                 "n_in_range": int(np.count_nonzero(keep))}  # fmt: skip
         a = Anchors(idx[keep], z[keep].astype(np.float64), xv[keep].astype(np.float64),
                     np.ones(int(keep.sum()), bool), info)  # fmt: skip
-        if self.use_csf:
+        if self.semantic:
+            a.ground = semantic_mask(frame, x.shape).ravel()[a.index]
+            info["n_ground"] = int(a.ground.sum())
+        elif self.use_csf:
             agl = frame_agl(frame)
             if not np.isfinite(agl):
                 raise FitError("no AGL for the CSF correction factor")
