@@ -242,3 +242,64 @@ def test_synthetic_world_end_to_end(tmp_path):
     z_true = np.array([camera_center(f.cam_from_world)[2] for f in frames])
     assert np.all(np.abs(h["z"][1:] - z_true) < 6.0)  # GDEM noise, DSM and GPS: metres
     assert np.all(np.abs(h["agl"][1:] - np.array([f.agl_m for f in frames])) < 6.0)
+
+
+def _results_without_timings(out):
+    rows = list(csv.reader((out / "per_frame.csv").open()))
+    ms = rows[0].index("ms")
+    csv_rows = [[c for i, c in enumerate(r) if i != ms] for r in rows]
+    summary = json.loads((out / "summary.json").read_text())
+    for by in summary.values():
+        for e in by.values():
+            e.pop("mean_ms")
+    maps = {p.relative_to(out).as_posix(): p.read_bytes() for p in (out / "error_maps").rglob("*.png")}
+    return csv_rows, json.dumps(summary, sort_keys=True), maps
+
+
+def test_workers_give_the_results_of_one_worker(dataset, tmp_path):
+    """Frames scored on 2 processes (chunks of frames; a temporal method keeps its scene in one
+    chunk) give per_frame.csv, summary.json and error maps equal to one worker's, byte for
+    byte, timings aside."""
+    root, pred = dataset
+    cal = tmp_path / "calib.json"
+    calmod.calibrate(root, pred, cal, scenes=["flat"])
+    methods = ["reference-lsq", "fixed", "camera-height-fast", "tandepth-fast", "tandepth-robust",
+               "tandepth-temporal"]  # fmt: skip
+    got = {}
+    for w in (1, 2):
+        ev.evaluate(root, pred, methods, tmp_path / f"w{w}", calibration=cal, error_maps=2,
+                    gdem_cache=tmp_path / "cache", workers=w)  # fmt: skip
+        got[w] = _results_without_timings(tmp_path / f"w{w}")
+    assert got[1][0] == got[2][0] and got[1][1] == got[2][1]
+    assert got[1][2] == got[2][2] and len(got[1][2]) == 2 * 2 * len(methods)
+
+
+def test_a_frame_queries_the_tiles_once_and_runs_csf_once_per_configuration(dataset, tmp_path,
+                                                                            monkeypatch):  # fmt: skip
+    """Counting the real work: the three tandepth variants of a frame share one tile query,
+    and the methods sharing a CSF configuration one CSF run (tandepth and camera-height: the
+    paper's; tandepth-detrend and tandepth-robust: 64x128 + detrend)."""
+    from uavid3d.geo.tiles import TileStore
+    from uavid3d.scaling import common
+
+    root, pred = dataset
+    cal = tmp_path / "calib.json"
+    calmod.calibrate(root, pred, cal, scenes=["flat"])
+    calls = {"query": 0, "csf": 0}
+    query, csf = TileStore.query_view, common.csf_ground_mask
+
+    def counted_query(self, *a, **k):
+        calls["query"] += 1
+        return query(self, *a, **k)
+
+    def counted_csf(*a, **k):
+        calls["csf"] += 1
+        return csf(*a, **k)
+
+    monkeypatch.setattr(TileStore, "query_view", counted_query)
+    monkeypatch.setattr(common, "csf_ground_mask", counted_csf)
+    s = ev.evaluate(root, pred, ["camera-height", "tandepth", "tandepth-detrend", "tandepth-robust"],
+                    tmp_path / "r", calibration=cal, gdem_cache=tmp_path / "cache", error_maps=0)  # fmt: skip
+    n = sum(e["tandepth"]["n_frames"] for e in s.values())
+    assert n == 8 and all(e["tandepth"]["n_fallback"] == 0 for e in s.values())
+    assert calls == {"query": n, "csf": 2 * n}

@@ -40,7 +40,7 @@ import numpy as np
 from ..errors import InputError
 from ..metrics import resize_prediction
 
-__all__ = ["protocol", "Predictions", "iter_frames", "evaluate", "format_table", "tables_text",
+__all__ = ["protocol", "Predictions", "iter_frames", "plan_frames", "evaluate", "format_table", "tables_text",
            "open_scenes", "TABLE_LABELS"]  # fmt: skip
 
 log = logging.getLogger(__name__)
@@ -147,24 +147,36 @@ def iter_frames(data, pred: Predictions, *, scenes=None, max_frames=None,
                 missing: list | None = None) -> Iterator[FrameItem]:  # fmt: skip
     """Frames with a prediction, in (scene, sequence, index) order. Frames without one are
     appended to ``missing`` (scene, frame_id)."""
+    for sc, recs in plan_frames(data, pred, scenes=scenes, max_frames=max_frames,
+                                missing=missing):  # fmt: skip
+        for rec, p in recs:
+            gt = sc.load_depth(rec.frame_id)
+            yield FrameItem(sc, rec, gt, resize_prediction(pred.load(p), gt.shape))
+
+
+def plan_frames(data, pred: Predictions, *, scenes=None, max_frames=None,
+                missing: list | None = None) -> list:  # fmt: skip
+    """``[(scene, [(record, prediction path), ...])]``: the frames :func:`iter_frames` yields,
+    in its order, without loading them."""
     all_scenes = open_scenes(data)
     chosen = [s for s in all_scenes if not scenes or s.scene_id in scenes]
     if scenes and len(chosen) != len(set(scenes)):
         known = [s.scene_id for s in all_scenes]
         raise InputError(f"{data}: scenes {sorted(set(scenes) - set(known))} not in {known}")
+    out = []
     for sc in chosen:
-        n = 0
+        recs = []
         for rec in sorted(sc.frames, key=lambda r: (r.sequence, r.index)):
             p = pred.path(sc.scene_id, rec.frame_id)
             if p is None:
                 if missing is not None:
                     missing.append((sc.scene_id, rec.frame_id))
                 continue
-            gt = sc.load_depth(rec.frame_id)
-            yield FrameItem(sc, rec, gt, resize_prediction(pred.load(p), gt.shape))
-            n += 1
-            if max_frames and n >= max_frames:
+            recs.append((rec, p))
+            if max_frames and len(recs) >= max_frames:
                 break
+        out.append((sc, recs))
+    return out
 
 
 # -- evaluation --------------------------------------------------------------------------------
@@ -199,9 +211,10 @@ def _error_map(depth, gt, lo, hi, vmax=0.2) -> np.ndarray:
 class _Run:
     """What one evaluation collects while it walks the frames."""
 
-    out: Path
+    out: Path | None  # None: error maps are kept in ``maps`` (a worker's chunk)
     error_maps: int
     rows: list = field(default_factory=list)
+    maps: list = field(default_factory=list)  # (scene, label, file name, png bytes)
     per: dict = field(default_factory=dict)  # scene -> label -> rows
     missing: list = field(default_factory=list)  # (scene, frame_id) without a prediction
     warnings: list = field(default_factory=list)
@@ -210,7 +223,8 @@ class _Run:
     n_no_gt: int = 0
 
 
-def _start_scene(run: _Run, sc, built, *, need_tiles: bool, gdem_cache, progress: bool) -> None:
+def _start_scene(run: _Run, sc, built, *, need_tiles: bool, gdem_cache, progress: bool,
+                 gdem_config=None) -> None:  # fmt: skip
     """A new scene: methods forget their state; its GDEM tiles are prepared if needed."""
     from ..geo.prepare import prepare_scene
 
@@ -219,7 +233,7 @@ def _start_scene(run: _Run, sc, built, *, need_tiles: bool, gdem_cache, progress
         m.reset()
     if need_tiles and sid not in run.tiles:
         try:
-            run.tiles[sid] = prepare_scene(sc, cache_dir=gdem_cache)
+            run.tiles[sid] = prepare_scene(sc, cache_dir=gdem_cache, config=gdem_config)
         except InputError as e:
             run.tiles[sid] = None
             run.warnings.append(f"{sid}: no GDEM tiles ({e}); TanDepth uses its fallback")
@@ -231,15 +245,17 @@ def _start_scene(run: _Run, sc, built, *, need_tiles: bool, gdem_cache, progress
 def _score_frame(run: _Run, item: FrameItem, built, *, kind: str, agl_source: str) -> None:
     """Every method on one frame: a per-frame row each, and its first error maps."""
     from ..scaling import Frame
+    from .evaluate_workers import FrameTiles
 
     sc, rec = item.scene, item.record
+    tiles = run.tiles.get(sc.scene_id)
     lo, hi = sc.meta.depth_range
     if not np.any((item.gt >= lo) & (item.gt <= hi)):
         run.n_no_gt += 1
         return
     agl = rec.agl_m if agl_source == "frames" else float("nan")
     frame = Frame(rec.camera, rec.cam_from_world, agl=agl, depth_range=(lo, hi),
-                  gt_depth=item.gt, tiles=run.tiles.get(sc.scene_id), frame_id=rec.frame_id,
+                  gt_depth=item.gt, tiles=FrameTiles(tiles) if tiles is not None else None, frame_id=rec.frame_id,
                   sequence=rec.sequence, index=rec.index, kind=kind, views=sc,
                   semantic=sc.load_semantic(rec.frame_id))  # fmt: skip
     for label, m in built:
@@ -268,7 +284,10 @@ def _score_method(run: _Run, label: str, m, item: FrameItem, frame) -> dict:
             run.maps_done[k] = run.maps_done.get(k, 0) + 1
             ok, buf = cv2.imencode(".png", _error_map(depth, item.gt, lo, hi))
             name = f"{rec.frame_id}__{label.replace(':', '_').replace('/', '_')}.png"
-            atomic_write_bytes(run.out / "error_maps" / sid / name, buf.tobytes())
+            if run.out is None:
+                run.maps.append((sid, label, name, buf.tobytes()))
+            else:
+                atomic_write_bytes(run.out / "error_maps" / sid / name, buf.tobytes())
     return row
 
 
@@ -334,7 +353,8 @@ def _record(run: _Run, summary, built, cal, *, data, pred, kind, max_frames, agl
 def evaluate(data, pred, methods: list[str], out, *, calibration=None, scenes=None,
              max_frames: int | None = None, error_maps: int = 3, gdem_cache=None,
              pred_kind: str | None = None, command: list[str] | None = None,
-             agl_source: str = "frames", progress: bool = False) -> dict:  # fmt: skip
+             agl_source: str = "frames", progress: bool = False, gdem_config=None,
+             workers: int = 1) -> dict:  # fmt: skip
     """Run ``methods`` (registry names or ``name:key=value,...`` specs) on every frame of the
     dataset ``data`` with predictions in ``pred``; write the outputs to ``out`` (module
     docstring) and return the summary (scene -> method -> metrics and counts).
@@ -342,7 +362,10 @@ def evaluate(data, pred, methods: list[str], out, *, calibration=None, scenes=No
     ``agl_source``: ``"frames"`` uses ``agl_m`` of frames.csv (exact in the synthetic world);
     ``"gdem"`` uses the camera's absolute height minus the GDEM below it (paper: AGL "computed
     based on the true MSL altitude and a DEM"), what an online system has. ``progress`` logs
-    each scene as it starts."""
+    each scene as it starts. ``gdem_config``: the :class:`~uavid3d.geo.prepare.PrepareConfig`
+    of a GeoTIFF GDEM's preparation (default the paper's 0.05 pts/m^2; Table V varies it).
+    ``workers`` > 1 scores the frames on that many processes
+    (:mod:`uavid3d.bench.evaluate_workers`), with the outputs of one worker (timings aside)."""
     from ..scaling import load_calibration
     from ..store import atomic_write_bytes, atomic_write_json
 
@@ -358,12 +381,24 @@ def evaluate(data, pred, methods: list[str], out, *, calibration=None, scenes=No
     if len(set(labels)) != len(labels):
         raise InputError(f"methods given twice: {labels}")
     need_tiles = agl_source == "gdem" or any(m.needs_tiles for _, m in built)
+    def start(sc):
+        _start_scene(run, sc, built, need_tiles=need_tiles, gdem_cache=gdem_cache,
+                     progress=progress, gdem_config=gdem_config)  # fmt: skip
+
+    if workers > 1:
+        from .evaluate_workers import score_parallel
+
+        plan = plan_frames(data, preds, scenes=scenes, max_frames=max_frames, missing=run.missing)
+        plan = [(sc, [r.frame_id for r, _ in recs]) for sc, recs in plan if recs]
+        score_parallel(run, plan, built, data=data, preds=preds, agl_source=agl_source,
+                       workers=workers, start_scene=start)  # fmt: skip
     last_scene = None
-    for item in iter_frames(data, preds, scenes=scenes, max_frames=max_frames, missing=run.missing):
+    items = () if workers > 1 else iter_frames(data, preds, scenes=scenes, max_frames=max_frames,
+                                                 missing=run.missing)  # fmt: skip
+    for item in items:
         if item.scene.scene_id != last_scene:
             last_scene = item.scene.scene_id
-            _start_scene(run, item.scene, built, need_tiles=need_tiles, gdem_cache=gdem_cache,
-                         progress=progress)  # fmt: skip
+            start(item.scene)
         _score_frame(run, item, built, kind=preds.kind, agl_source=agl_source)
     if not run.rows:
         raise InputError(f"no frame of {data} has a prediction in {pred}")

@@ -17,7 +17,8 @@ def command_line(a: argparse.Namespace, name: str) -> list[str]:
     right however the CLI was entered: console script, ``python -m`` or ``cli.main(argv)``)."""
     cmd = ["uavid3d", name]
     for k, v in sorted(vars(a).items()):
-        if k in ("func", "command") or v is None or v is False:
+        # --workers changes how long a run takes, not what it gives: not recorded.
+        if k in ("func", "command", "workers") or v is None or v is False:
             continue
         opt = "--" + k.replace("_", "-")
         if v is True:
@@ -74,6 +75,9 @@ def _register_evaluate(sub) -> None:
     p.add_argument("--pred-kind", choices=PRED_KINDS)
     p.add_argument("--agl", choices=("frames", "gdem"), default="frames",
                    help="AGL from frames.csv agl_m (default) or camera height minus the GDEM")  # fmt: skip
+    p.add_argument("--workers", type=int, default=0,
+                   help="processes scoring frames in parallel (default 0: one per core; the "
+                   "results are those of one worker, timings aside)")  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="do not print the table")
     p.set_defaults(func=_evaluate)
 
@@ -89,13 +93,16 @@ def _calibrate(a) -> int:
 
 
 def _evaluate(a) -> int:
+    import os
+
     from ..bench.evaluate import evaluate, protocol
 
     summary = evaluate(a.data, a.pred, a.methods, a.out, calibration=a.calibration,
                        scenes=a.scenes, max_frames=a.max_frames, error_maps=a.error_maps,
                        gdem_cache=a.gdem_cache, pred_kind=a.pred_kind,
                        command=command_line(a, "evaluate"), agl_source=a.agl,
-                       progress=not a.quiet)  # fmt: skip
+                       progress=not a.quiet,
+                       workers=a.workers if a.workers > 0 else (os.cpu_count() or 1))  # fmt: skip
     if not a.quiet:
         print((Path(a.out) / "table.md").read_text(), end="")
         print(

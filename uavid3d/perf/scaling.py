@@ -1,6 +1,7 @@
 """``uavid3d perf tandepth``: TanDepth per frame at 512x1024 with the CSF on a 64x128 depth map
-(the Discussion's speed-up) next to the paper's configuration (full-resolution CSF), measured in
-the same run, on one core.
+(``tandepth-fast``, the Discussion's speed-up) next to the paper's configuration (``tandepth``:
+full-resolution CSF), measured in the same run, on one core. ``uavid3d perf methods``: every
+online method alone, on a good and a poor prediction, and the demo's methods on one frame.
 
 The frame is analytic (``scaling.analytic``): a UAVid-Germany-like view (45 m AGL, 45 deg pitch,
 72 deg HFOV) over flat ground with box buildings, and a Depth-Anything-like relative disparity
@@ -56,7 +57,7 @@ def bench_frame(seed: int = 0):
 @benchmark("tandepth")
 def _bench_tandepth(repeat: int) -> dict:
     from ..geo.tiles import TileStore, WorldFrame
-    from ..ground import CSFParams, csf_ground_mask
+    from ..ground import CSF_FAST, CSFParams, csf_ground_mask
     from ..metrics import compute_metrics
     from ..project import project_points
     from ..scaling import Frame, get_method
@@ -64,8 +65,8 @@ def _bench_tandepth(repeat: int) -> dict:
     cam, T, depth, rel, pts, cal = bench_frame()
     rng = (30.0, 150.0)
     whole = _WholeTile(pts)
-    fast = get_method("tandepth", calibration=cal)
-    paper = get_method("tandepth", calibration=cal, csf={"size": None})
+    fast = get_method("tandepth-fast", calibration=cal)
+    paper = get_method("tandepth", calibration=cal)  # full-resolution CSF (protocol 1.1)
 
     def frame(tiles):
         return Frame(cam, T, agl=45.0, depth_range=rng, tiles=tiles)
@@ -81,7 +82,8 @@ def _bench_tandepth(repeat: int) -> dict:
         n_retrieved = len(store.query_view(cam, T, rng[1]))
     # Breakdown of the fast path.
     s_bar, t_bar = cal["scale"], cal["shift"]
-    t_csf = median_ms(lambda: csf_ground_mask(rel, cam, T, 45.0, s_bar=s_bar, t_bar=t_bar), repeat)
+    t_csf = median_ms(lambda: csf_ground_mask(rel, cam, T, 45.0, s_bar=s_bar, t_bar=t_bar,
+                                              params=CSF_FAST), repeat)  # fmt: skip
     t_proj = median_ms(lambda: project_points(pts, cam, T), repeat)
     scores = {}
     for name, m in (("fast", fast), ("paper", paper)):
@@ -91,7 +93,7 @@ def _bench_tandepth(repeat: int) -> dict:
         scores[name + "_anchors"] = r.n_anchors
     full_mask = csf_ground_mask(rel, cam, T, 45.0, s_bar=s_bar, t_bar=t_bar,
                                 params=CSFParams(size=None)).mask  # fmt: skip
-    small_mask = csf_ground_mask(rel, cam, T, 45.0, s_bar=s_bar, t_bar=t_bar).mask
+    small_mask = csf_ground_mask(rel, cam, T, 45.0, s_bar=s_bar, t_bar=t_bar, params=CSF_FAST).mask
     agree = float((full_mask == small_mask).mean())
     return {
         "image": "512x1024",
@@ -138,8 +140,8 @@ def _bench_flat_urban(repeat: int) -> dict:
             generate("flat-urban", f"{tmp}/w{seed}", seed=seed, frames=4, progress=False)
         cal = calibrate(f"{tmp}/w1/gt", f"{tmp}/w1/predictions/da-like", f"{tmp}/cal.json",
                         command=[])  # fmt: skip
-        fast = get_method("tandepth", calibration=cal)
-        paper = get_method("tandepth", calibration=cal, csf={"size": None})
+        fast = get_method("tandepth-fast", calibration=cal)
+        paper = get_method("tandepth", calibration=cal)
         times = {"fast": [], "paper": []}
         cpu = {"fast": [], "paper": []}
         scores = {"fast": [], "paper": []}
@@ -167,3 +169,71 @@ def _bench_flat_urban(repeat: int) -> dict:
             "cpu_ratio": round(cp / cf, 2),
             "abs_rel": round(af, 5), "abs_rel_paper": round(ap, 5),
             "abs_rel_delta": round(af - ap, 5)}  # fmt: skip
+
+
+
+# Every method of the registry that runs online on one frame (flow needs other views; the
+# temporal one needs a sequence), at its own configuration, and the demo's set on one frame.
+ONLINE = ("fixed", "camera-height", "camera-height-fast", "camera-height-detrend", "tandepth",
+          "tandepth-fast", "tandepth-detrend", "tandepth-robust")  # fmt: skip
+FULL_RES_CSF = ("camera-height", "tandepth")  # the paper's configuration: reported apart
+
+
+def _method(name: str, cal):
+    from ..scaling import get_method, method_info
+
+    return get_method(name, **({"calibration": cal} if method_info(name).needs_calibration else {}))
+
+
+def _time_method(m, rel, frame, repeat: int) -> float:
+    n = max(3, repeat // 10) if m.name in FULL_RES_CSF else repeat
+    return round(median_ms(lambda: m.recover(rel, frame()), n, warmup=1), 2)
+
+
+@benchmark("methods")
+def _bench_methods(repeat: int) -> dict:
+    """ms per 512x1024 frame of every online method alone (a fresh frame each run: nothing
+    shared), on the benchmark frame with a foundation-model-like prediction (``good``) and a
+    poorer one (``poor``: a 30 % smooth warp, as the ssl-like model), with the CSF cloth each
+    gives; and the demo's methods on one frame as ``uavid3d evaluate`` runs them (one shared
+    frame: one CSF per configuration, one tile query), next to the same without the per-frame
+    tile memo (each tandepth variant querying the tiles itself, as before)."""
+    from ..bench.evaluate_workers import FrameTiles
+    from ..demo import DEMO_METHODS
+    from ..geo.tiles import TileStore, WorldFrame
+    from ..ground import csf_ground_mask
+    from ..scaling import Frame, is_offline
+    from ..scaling.analytic import ssi_prediction
+
+    cam, T, depth, rel, pts, cal = bench_frame()
+    poor = ssi_prediction(depth, scale=0.018, shift=0.0012, noise=0.002, smooth_noise=0.3)
+    rng = (30.0, 150.0)
+    out: dict = {"image": "512x1024", "full_res_csf": list(FULL_RES_CSF)}
+    with tempfile.TemporaryDirectory() as tmp:
+        store = TileStore.write(tmp, pts, frame=WorldFrame("EPSG:32632", (0, 0, 0), "?"),
+                                tile_size=250.0)  # fmt: skip
+
+        def frame(memo=True):
+            tiles = FrameTiles(store) if memo else store
+            return Frame(cam, T, agl=45.0, depth_range=rng, tiles=tiles)
+
+        for label, r in (("good", rel), ("poor", poor)):
+            row = {name: _time_method(_method(name, cal), r, frame, repeat) for name in ONLINE}
+            g = csf_ground_mask(r, cam, T, 45.0, s_bar=cal["scale"], t_bar=cal["shift"],
+                                max_depth=rng[1])  # fmt: skip
+            row["csf_cloth_nodes"] = int(g.cloth_shape[0] * g.cloth_shape[1])
+            out[label] = row
+        demo = [_method(n, cal) for n in DEMO_METHODS if not is_offline(n)]
+
+        def demo_frame(memo):
+            f = frame(memo)
+            for m in demo:
+                m.recover(rel, f)
+
+        n = max(3, repeat // 10)
+        out["demo_frame_ms"] = round(median_ms(lambda: demo_frame(True), n, warmup=1), 2)
+        out["demo_frame_no_tile_memo_ms"] = round(median_ms(lambda: demo_frame(False), n,
+                                                            warmup=1), 2)  # fmt: skip
+    out["under_50ms"] = {k: v < 50 for k, v in out["good"].items()
+                         if k in ONLINE and k not in FULL_RES_CSF}  # fmt: skip
+    return out
