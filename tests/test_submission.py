@@ -289,8 +289,10 @@ def test_yaml_problems_all_named(gt, preds, tmp_path):
     spec = ["tandepth:calibration=/etc/passwd,csf.size=full", "nope:x=1", "tandepth"]
     (sub / "submission.yaml").write_text(yaml.safe_dump({**META, "scaling": spec}))
     rep = validate(sub, gt)
-    _check(rep, f"scaling methods {spec[:2]} are not in the benchmark protocol",
-           "allowed: camera-height, fixed, none, reference-lsq")
+    _check(rep, f"scaling methods {spec[:2]} are not in the benchmark protocol", "allowed: ")
+    allowed = rep.text().split("allowed: ", 1)[1].split(")", 1)[0].split(", ")
+    assert {"camera-height", "fixed", "none", "reference-lsq", "tandepth"} <= set(allowed)
+    assert not any(":" in a for a in allowed)  # names only, never specs
     assert "exists" not in rep.text() and "not found" not in rep.text()  # no server paths probed
     (sub / "submission.yaml").write_text(yaml.safe_dump({**META, "scaling": ["none"]}))
     _check(validate(sub, gt), "scaling 'none' keeps the scale of metric-depth predictions")

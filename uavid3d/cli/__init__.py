@@ -22,7 +22,7 @@ from ..versions import versions
 
 # Modules that provide commands, in the order `--help` lists them.
 COMMAND_MODULES = [f"uavid3d.cli.{m}" for m in (
-    "demo", "synth", "build", "gdem", "evaluate", "predict", "data", "submit", "leaderboard", "perf", "check")]
+    "demo", "synth", "build", "gdem", "evaluate", "predict", "data", "submit", "leaderboard", "perf", "check", "reproduce")]
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130
 

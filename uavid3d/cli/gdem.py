@@ -19,13 +19,25 @@ def register(sub) -> None:
     p.set_defaults(func=lambda a: (p.print_help(), 2)[1])
 
 
+def _density(text: str):
+    import argparse
+
+    if text == "original":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"density must be points per m^2 or 'original', got {text!r}") from None
+
+
 def _add_prepare(gs) -> None:
     pp = gs.add_parser("prepare", help="DEM GeoTIFF -> densified tiles in a scene's world frame")
     pp.add_argument("dem", nargs="+", help="DEM GeoTIFF (e.g. a TanDEM-X or Copernicus tile); "
                     "several tiles, a folder of them or a GDAL .vrt are mosaicked")  # fmt: skip
     pp.add_argument("--scene", required=True, help="scene folder (scene.json, frames.csv)")
     pp.add_argument("--out", help="tile folder (default SCENE_DIR/../gdem_tiles/<scene>)")
-    pp.add_argument("--density", type=float, default=0.05, help="points per m^2 (default 0.05)")
+    pp.add_argument("--density", type=_density, default=0.05,
+                    help="points per m^2 (default 0.05), or 'original': the DEM's own nodes (paper Table V)")
     pp.add_argument("--seed", type=int, default=0)
     pp.add_argument("--tile-size", type=float, default=250.0, help="tile side in metres")
     pp.add_argument("--area", choices=("surface", "horizontal"), default="surface")

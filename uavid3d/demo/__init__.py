@@ -7,8 +7,10 @@
 3. calibrate ``fixed`` on ``flat-urban`` (the paper calibrates on UAVid Germany val), then
    evaluate every scaling method on both models against the *built* dataset, as the paper
    evaluates against its COLMAP reconstructions;
-4. put the results on a leaderboard (``<out>/leaderboard``) and write ``<out>/report.html`` with
-   the tables, qualitative error maps (paper Fig. 6) and depth histograms (paper Fig. 3b).
+4. put the results on a leaderboard (``<out>/leaderboard``) and run the paper's experiments on
+   the built scenes (``uavid3d reproduce``'s library function, into ``<out>/reproduce``) for
+   ``<out>/report.html``: Tables I-V with the paper's values beside, Fig. 3, Fig. 6, the CSF
+   timing, the QA of the built scenes.
 
 Each step is the library function the corresponding command runs; the demo only chains them.
 Steps whose outputs exist are reused (the builder's own records decide for builds), so an
@@ -44,6 +46,9 @@ DEMO_SIZE = (384, 768)
 # Fusion on the image grid instead of twice its size (dense.fusion_upsample 1): ~40 % less
 # dense-stage time for ~6 points of label coverage; the recipes keep 2.
 DEMO_FUSION_UPSAMPLE = 1
+# The report's experiments (Tables I-V, figures, CSF timing: ``uavid3d reproduce`` on the built
+# scenes) on this many frames per scene; the leaderboard's evaluation above scores every frame.
+DEMO_REPORT_FRAMES = 8
 
 
 def recipes_dir() -> Path:
@@ -144,7 +149,10 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     # 4. leaderboard and report
     _leaderboard(out / "leaderboard", results, quick, seed, presets, frames, size)
     timings["total"] = round(time.perf_counter() - t_start, 1)
-    report = write_report(out, results, datasets, build_info, timings)
+    cal_preset = CALIBRATION_PRESET if CALIBRATION_PRESET in presets else presets[0]
+    report = write_report(out, results, datasets, build_info, timings, raw=raw, models=DEMO_MODELS,
+                          calibration_preset=cal_preset, max_frames=DEMO_REPORT_FRAMES,
+                          workers=n_workers)  # fmt: skip
     _log(f"done in {timings['total']} s: {report}")
     return report
 

@@ -37,7 +37,7 @@ from .flightlog import is_srt, read_flight_log
 from .lidar import check_lidar_file, lidar_files, read_lidar_ground
 from .tiles import FORMAT_VERSION, TileStore
 
-__all__ = ["PrepareConfig", "prepare", "prepare_scene", "prepare_for_scene", "scene_bounds",
+__all__ = ["PrepareConfig", "ORIGINAL", "prepare", "prepare_scene", "prepare_for_scene", "scene_bounds",
            "scene_view_xy", "check_coverage",
            "scene_gdem_source", "scene_reference", "stated_vertical_offset",
            "apply_stated_offset"]  # fmt: skip
@@ -49,11 +49,14 @@ _CHECK_ONLY = ("datum_min_points", "max_uncovered")
 
 # The libraries whose versions a tile index records.
 VERSION_DISTS = ("uavid3d", "rasterio", "pyproj", "numpy")
+# PrepareConfig.density that keeps the DEM's own grid nodes, not densified (the paper's Table V
+# "Original" row: TanDEM-X at its 30 m spacing).
+ORIGINAL = "original"
 
 
 @dataclass
 class PrepareConfig:
-    density: float = 0.05
+    density: float | str = 0.05  # points per m^2, or ORIGINAL: the DEM's nodes as they are
     seed: int = 0
     tile_size: float = 250.0
     area: str = "surface"
@@ -120,7 +123,10 @@ def prepare(dem_path, out, *, frame: WorldFrame, bounds_world, config: PrepareCo
             log.warning("%s: %s", where, chk.message)
     nodes = np.stack([surf.x, surf.y, surf.z], -1).reshape(-1, 3)
     tris = grid_triangles(valid)
-    pts = densify(nodes, tris, cfg.density, seed=cfg.seed, area=cfg.area)
+    if cfg.density == ORIGINAL:
+        pts = nodes[valid.ravel()]
+    else:
+        pts = densify(nodes, tris, cfg.density, seed=cfg.seed, area=cfg.area)
     meta = {"fingerprint": fingerprint,
             "dem": {**_dem_record(dem_path, dem), "crs_wkt": dem.crs_wkt, "window": list(dem.window),
                     "nodata": dem.nodata, "vertical_datum": normalize_datum(dem_datum),

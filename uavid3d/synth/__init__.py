@@ -43,7 +43,8 @@ Output folder (``generate`` returns it)::
     gt/dataset.json, gt/<preset>-<area>/...  exact GT in the canonical store layout
                                     (uavid3d.store): one scene per area (e.g. flat-urban-a holds
                                     seq1 and seq2, flat-urban-b holds seq3); pinhole, z-depth
-                                    uint16 PNG (depth_scale 64), 0 = sky; frames.csv poses are
+                                    uint16 PNG (depth_scale 64), 0 = sky; semantic/ class-index
+                                    labels of every frame (the pinhole render's); frames.csv poses are
                                     cam_from_world in the world frame, agl_m exact; scene.json
                                     has depth_range and ``sources`` (paths relative to the scene
                                     folder: sequences, lidar files + CRS + datum, gdem file +

@@ -22,6 +22,7 @@ from ..store import (
     encode_rgb_png,  # fmt: skip
     write_dataset_index,
 )
+from ..store.semantic import from_colors
 from . import sensors
 from .flight import camera_poses, make_camera
 from .predictions import MODELS, SequencePredictor, model_card
@@ -231,7 +232,7 @@ class _FrameWriter:
                           float(tr["agl"][f["index"]]))  # fmt: skip
         w = self.writers[f["area"]]
         w.add_file(f"rgb/{f['id']}.png", rgb_png)
-        w.add_frame(rec, None, fr.depth)
+        w.add_frame(rec, None, fr.depth, semantic=from_colors(fr.labels, name=f["id"]))
         for m in run.p.predictions:
             pred = self.predictors[(m, f["seq"])].predict(f["index"], fr.depth, fr.material)
             atomic_write_bytes(out / "predictions" / m / f"{f['id']}.npy", _npy_bytes(pred))
