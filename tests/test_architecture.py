@@ -163,3 +163,32 @@ def test_relative_imports_resolve_like_python(tmp_path):
     got = imported_modules(pkg / "scaling" / "__init__.py", "uavid3d.scaling", "uavid3d")
     assert got == [(1, "uavid3d.scaling.base"), (2, "uavid3d.store")]
     assert violations(pkg) == ["scaling/base.py:5: scaling -> synth (uavid3d.synth.world)"]
+
+
+# -- sizes: a module a reader can hold, functions that read as named steps ---------------------
+MAX_MODULE_LINES, MAX_FUNCTION_LINES = 500, 80
+
+
+def oversized(root: Path) -> list[str]:
+    """Modules over MAX_MODULE_LINES and functions over MAX_FUNCTION_LINES lines."""
+    found = []
+    for path in sorted(root.rglob("*.py")):
+        src = path.read_text()
+        if src.count("\n") > MAX_MODULE_LINES:
+            found.append(f"{path.relative_to(root)}: {src.count(chr(10))} lines")
+        for node in ast.walk(ast.parse(src)):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    found.append(f"{path.relative_to(root)}:{node.lineno} {node.name}: {n} lines")
+    return found
+
+
+def test_modules_and_functions_stay_readable(tmp_path):
+    assert oversized(PACKAGE_DIR) == []
+    root = _copy_package(tmp_path)
+    body = "".join(f"    x{i} = {i}\n" for i in range(MAX_FUNCTION_LINES))
+    (root / "long_one.py").write_text(f"def _long():\n{body}")
+    (root / "big_one.py").write_text("X = 1\n" * (MAX_MODULE_LINES + 1))
+    assert oversized(root) == [f"big_one.py: {MAX_MODULE_LINES + 1} lines",
+                               f"long_one.py:1 _long: {MAX_FUNCTION_LINES + 1} lines"]
