@@ -8,12 +8,13 @@ import argparse
 import json
 import re
 import shutil
-import subprocess
-from html.parser import HTMLParser
 from pathlib import Path
 
 import numpy as np
 import pytest
+from html_support import HtmlTables as _Tables
+from html_support import chromium as _chromium
+from html_support import needs_chromium
 
 from uavid3d import PROTOCOL_VERSION
 from uavid3d.bench.leaderboard import (
@@ -230,57 +231,6 @@ def test_cli_add_and_render(tmp_path, capsys):
 
 
 # -- headless Chromium ---------------------------------------------------------------------------
-CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
-needs_chromium = pytest.mark.skipif(CHROMIUM is None, reason="Debian's chromium is not installed "
-                                    "(apt-get install -y chromium; CI installs it)")  # fmt: skip
-
-
-def _chromium(tmp_path, *args) -> subprocess.CompletedProcess:
-    profile = tmp_path / "profile"
-    profile.mkdir(exist_ok=True)
-    cmd = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
-           "--disable-component-update", "--disable-sync", "--no-first-run", f"--user-data-dir={profile}",
-           *args]  # fmt: skip
-    return subprocess.run(cmd, capture_output=True, text=True, timeout=90)
-
-
-class _Tables(HTMLParser):
-    """Rows of every table (cell texts), the table attributes, and the body's attributes."""
-
-    def __init__(self):
-        super().__init__()
-        self.tables, self.body, self._cell, self._row = {}, {}, None, None
-        self._cur = None
-
-    def handle_starttag(self, tag, attrs):
-        a = dict(attrs)
-        if tag == "body":
-            self.body = a
-        elif tag == "table":
-            self._cur = a.get("id")
-            self.tables[self._cur] = {"attrs": a, "head": [], "rows": []}
-        elif tag == "tr" and self._cur:
-            self._row = []
-        elif tag in ("td", "th") and self._row is not None:
-            self._cell = ""
-
-    def handle_endtag(self, tag):
-        if tag in ("td", "th") and self._cell is not None:
-            self._row.append(self._cell.strip())
-            self._cell = None
-        elif tag == "tr" and self._row is not None:
-            t = self.tables[self._cur]
-            if t["head"]:
-                t["rows"].append(self._row)
-            else:
-                t["head"] = self._row
-            self._row = None
-        elif tag == "table":
-            self._cur = None
-
-    def handle_data(self, data):
-        if self._cell is not None:
-            self._cell += data
 
 
 @needs_chromium

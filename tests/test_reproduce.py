@@ -6,10 +6,11 @@ from __future__ import annotations
 
 import json
 import re
-from html.parser import HTMLParser
 
 import pytest
-from test_leaderboard import _chromium, _latex_rows, _paper, needs_chromium
+from html_support import HtmlTables, needs_chromium
+from html_support import chromium as _chromium
+from test_leaderboard import _latex_rows, _paper
 
 from uavid3d.bench.paper import paper_table
 from uavid3d.bench.reproduce import EXPERIMENTS, run_experiment
@@ -18,41 +19,11 @@ from uavid3d.cli import main
 EXPERIMENT_DIRS = ["calibration", *(e.name for e in EXPERIMENTS), "csf-timing", "fig-3", "fig-6"]
 
 
-class _Tables(HTMLParser):
-    """id -> rows (cell texts) of every <table>."""
-
-    def __init__(self):
-        super().__init__()
-        self.tables, self._cur, self._row, self._cell = {}, None, None, None
-
-    def handle_starttag(self, tag, attrs):
-        if tag == "table":
-            self._cur = dict(attrs).get("id")
-            self.tables[self._cur] = []
-        elif tag == "tr" and self._cur is not None:
-            self._row = []
-        elif tag in ("td", "th") and self._row is not None:
-            self._cell = ""
-
-    def handle_endtag(self, tag):
-        if tag in ("td", "th") and self._cell is not None:
-            self._row.append(self._cell.strip())
-            self._cell = None
-        elif tag == "tr" and self._row is not None:
-            self.tables[self._cur].append(self._row)
-            self._row = None
-        elif tag == "table":
-            self._cur = None
-
-    def handle_data(self, data):
-        if self._cell is not None:
-            self._cell += data
-
-
 def _parse(text: str) -> dict:
-    p = _Tables()
+    """id -> every row of each <table> (cell texts), the header row first."""
+    p = HtmlTables()
     p.feed(text)
-    return p.tables
+    return {k: ([t["head"]] if t["head"] else []) + t["rows"] for k, t in p.tables.items()}
 
 
 def _mtimes(out) -> dict:

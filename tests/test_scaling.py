@@ -89,16 +89,22 @@ def test_camera_height_recovers_exact_warp_on_flat_ground():
     assert max_rel_err(r, depth_r) < 1e-6
 
 
-def test_methods_with_boxes_stay_exact_where_csf_removes_them(tmp_path):
-    # Buildings on flat ground; GDEM points on the ground under everything (a DTM): the
-    # projector's occlusion test and the CSF mask must keep roof pixels out of the fit.
+def city_world(tmp_path):
+    """Buildings on flat ground seen from 45 m, GDEM points on the ground under everything (a
+    DTM): (Tw, depth, ground, tiles, rel)."""
     scene = city(3, n=40, extent=150, y0=20)
     Tw = view(h=45.0)
     depth, ground = render(CAM, Tw, scene)
     rng = np.random.default_rng(0)
     xy = rng.uniform([-300, -50], [300, 300], (200_000, 2))
     tiles = TileStore.write(tmp_path, np.c_[xy, np.zeros(len(xy))], frame=FR)
-    rel = ssi_prediction(depth, scale=S, shift=T)
+    return Tw, depth, ground, tiles, ssi_prediction(depth, scale=S, shift=T)
+
+
+def test_methods_with_boxes_stay_exact_where_csf_removes_them(tmp_path):
+    # Buildings on flat ground; GDEM points on the ground under everything (a DTM): the
+    # projector's occlusion test and the CSF mask must keep roof pixels out of the fit.
+    Tw, depth, ground, tiles, rel = city_world(tmp_path)
     f = Frame(CAM, Tw, agl=45.0, depth_range=RANGE, tiles=tiles)
     with_csf = get_method("tandepth", calibration=CAL).recover(rel, f)
     no_csf = get_method("tandepth", calibration=CAL, use_csf=False).recover(rel, f)
@@ -217,13 +223,7 @@ def test_semantic_ground_replaces_csf_and_labels_decide(tmp_path):
     exact fit on a city; labels that call the roofs road pull the fit off; no labels: fallback."""
     from uavid3d.store.semantic import CLASSES
 
-    scene = city(3, n=40, extent=150, y0=20)
-    Tw = view(h=45.0)
-    depth, ground = render(CAM, Tw, scene)
-    rng = np.random.default_rng(0)
-    xy = rng.uniform([-300, -50], [300, 300], (200_000, 2))
-    tiles = TileStore.write(tmp_path, np.c_[xy, np.zeros(len(xy))], frame=FR)
-    rel = ssi_prediction(depth, scale=S, shift=T)
+    Tw, depth, ground, tiles, rel = city_world(tmp_path)
     road, building = CLASSES.index("road"), CLASSES.index("building")
     truth = np.where(ground, road, building).astype(np.uint8)
     wrong = np.full(ground.shape, road, np.uint8)  # everything "road": roofs leak in

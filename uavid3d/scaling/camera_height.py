@@ -26,44 +26,18 @@ from .base import (
     Frame,
     Method,
     ScaleResult,
-    accepted,
     aligned_to_depth,
     frame_agl,
     frame_disparity,
-    get_method,
     load_calibration,
     register_method,
 )
-from .common import FitError, as_csf_params, csf_mask, fit, in_range, semantic_mask
-
-
-@dataclass
-class _Fallback:
-    """Mixin: build the named fallback lazily with the parameters it shares."""
-
-    def _fallback_result(self, rel, frame, reason: str) -> ScaleResult:
-        if not self.fallback:
-            return ScaleResult.failed(self.name, reason)
-        fb = getattr(self, "_fb", None)
-        if fb is None:
-            fb = get_method(self.fallback, **accepted(self.fallback, self._shared()))
-            self._fb = fb
-        r = fb.recover(rel, frame)
-        # A chain is named in full: "camera-height>fixed" = camera-height fell back to fixed.
-        r.fallback = fb.name if not r.fallback else f"{fb.name}>{r.fallback}"
-        r.reason = f"{reason}; fell back to {fb.name}" + (f" ({r.reason})" if r.reason else "")
-        r.method = self.name
-        if not r.ok:
-            r.fallback = None
-        return r
-
-    def _shared(self) -> dict:
-        return {"calibration": self.calibration, "csf": self.csf}
+from .common import Fallback, FitError, as_csf_params, csf_mask, fit, in_range, semantic_mask
 
 
 @register_method
 @dataclass
-class CameraHeight(_Fallback, Method):
+class CameraHeight(Fallback, Method):
     """The paper's configuration: normals on every pixel (full resolution) and the adapted CSF
     at full resolution without detrending (the paper's CSFParams defaults), least squares of
     the relative disparity against ``h*``, fallback ``fixed``.

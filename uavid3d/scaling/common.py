@@ -5,14 +5,16 @@ and the disparity fit."""
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..align import DegenerateFitError, lsq_scale_shift, robust_scale_shift
 from ..ground import CSFParams, GroundError, GroundResult, csf_ground_mask
+from . import base
 from .base import Calibration, Frame
 
-__all__ = ["as_csf_params", "csf_mask", "semantic_mask", "in_range", "fit", "FitError"]
+__all__ = ["Fallback", "as_csf_params", "csf_mask", "semantic_mask", "in_range", "fit", "FitError"]
 
 
 class FitError(Exception):
@@ -99,3 +101,28 @@ def fit(x, y, mask, *, robust: str | None = None, min_points: int = 2) -> tuple[
     if not (np.isfinite(s) and np.isfinite(t) and s > 0):
         raise FitError(f"fit gave scale {s:.4g} (must be > 0)")
     return s, t, n
+
+
+@dataclass
+class Fallback:
+    """Mixin of the methods that name a ``fallback``: build it lazily with the parameters it
+    shares (calibration, CSF) and name the chain in the result."""
+
+    def _fallback_result(self, rel, frame, reason: str) -> base.ScaleResult:
+        if not self.fallback:
+            return base.ScaleResult.failed(self.name, reason)
+        fb = getattr(self, "_fb", None)
+        if fb is None:
+            fb = base.get_method(self.fallback, **base.accepted(self.fallback, self._shared()))
+            self._fb = fb
+        r = fb.recover(rel, frame)
+        # A chain is named in full: "camera-height>fixed" = camera-height fell back to fixed.
+        r.fallback = fb.name if not r.fallback else f"{fb.name}>{r.fallback}"
+        r.reason = f"{reason}; fell back to {fb.name}" + (f" ({r.reason})" if r.reason else "")
+        r.method = self.name
+        if not r.ok:
+            r.fallback = None
+        return r
+
+    def _shared(self) -> dict:
+        return {"calibration": self.calibration, "csf": self.csf}

@@ -50,8 +50,7 @@ from .base import (
     load_calibration,
     register_method,
 )
-from .camera_height import _Fallback
-from .common import FitError, as_csf_params, csf_mask, fit
+from .common import Fallback, FitError, as_csf_params, csf_mask, fit
 
 __all__ = ["dis_flow", "triangulate_rays", "triangulate_flow", "FlowDepth", "flow_depth",
            "neighbour_view", "FlowTriangulation", "TanDepthFlow"]  # fmt: skip
@@ -290,7 +289,7 @@ class FlowTriangulation(_FlowParams, Method):
 
 @register_method
 @dataclass
-class TanDepthFlow(_Fallback, _FlowParams, Method):
+class TanDepthFlow(Fallback, _FlowParams, Method):
     """TanDepth's fit with flow-triangulated anchors. Parameters: those of
     ``flow-triangulation``, plus ``calibration`` (CSF rough scaling), ``csf``, ``use_csf``,
     ``min_anchors``, ``fallback``."""

@@ -38,8 +38,7 @@ from .base import (
     load_calibration,
     register_method,
 )
-from .camera_height import _Fallback
-from .common import FitError, as_csf_params, csf_mask, fit, semantic_mask
+from .common import Fallback, FitError, as_csf_params, csf_mask, fit, semantic_mask
 
 
 @dataclass
@@ -60,7 +59,7 @@ class Anchors:
 
 @register_method
 @dataclass
-class TanDepth(_Fallback, Method):
+class TanDepth(Fallback, Method):
     """The paper's configuration: adapted CSF at full resolution without detrending (the
     paper's :class:`~uavid3d.ground.CSFParams` defaults), occlusion window (5, 7) and 0.04,
     least squares in disparity space (paper Eq. 4), fallback ``camera-height``.
