@@ -25,11 +25,23 @@ are the model's), ``sfm.json``. COLMAP's log goes to the build's ``logs/`` folde
 Determinism: SIFT and matching are deterministic per image/pair; RANSAC and the mapper are
 seeded and the mapper runs on ``mapper_threads`` (1 by default: Ceres with several threads
 was not bitwise repeatable in our runs).
+
+Resume: a killed step restarts from its beginning, never from what it left half done. Each
+step works in a hidden attempt folder (``.attempt-<pid>-<token>``: a copy of ``database.db``,
+or a new one for extraction, and its other outputs); only when the step has finished do its
+files replace the stage's (``os.replace``, the database last) and its ``.done-<step>`` marker
+is written. A restarted build removes the attempt folders of killed runs. (Matching resumed
+on a half-matched database skips the pairs already there, so RANSAC draws other samples for
+the rest than an uninterrupted run: another model, 21.7 m off on a flat-urban scene.) The
+attempt folder is new per run, so a task of a killed build still running on a Dask worker
+never writes into the files of the run that resumes it.
 """
 
 from __future__ import annotations
 
 import json
+import os
+import secrets
 import shutil
 from pathlib import Path
 
@@ -315,33 +327,94 @@ def _camera_groups(info: dict, conf: dict) -> tuple[dict[str, list[str]], list[d
 
 
 class _Steps:
-    """Finished steps are marked by ``out/.done-<step>`` files (hidden: not stage outputs)."""
+    """Finished steps are marked by ``out/.done-<step>`` files (hidden: not stage outputs); a
+    step runs in ``self.attempt``, a hidden folder of this run (see the module docstring)."""
 
     def __init__(self, out: Path, tick):
         self.out, self.tick = out, tick
+        for old in out.glob(".attempt-*"):  # left by killed runs: never resumed from
+            shutil.rmtree(old) if old.is_dir() else old.unlink()
+        self.attempt = out / f".attempt-{os.getpid()}-{secrets.token_hex(4)}"
 
     def run(self, name: str, fn) -> None:
         if not (self.out / f".done-{name}").exists():
+            self.attempt.mkdir(exist_ok=True)
             fn()
             atomic_write_bytes(self.out / f".done-{name}", b"")
         self.tick()
 
+    def on_db(self, name: str, fn, *, fresh: bool = False, keep: bool = True, results=()) -> None:
+        """Step ``name``: ``fn(db)`` on a copy of ``database.db`` in the attempt folder (a new
+        database when ``fresh``). When it returns, the attempt's ``results`` (names) replace
+        the stage's, then the database does when ``keep`` (read-only steps drop their copy)."""
+
+        def step():
+            work = self.attempt / DATABASE
+            _drop_db(work)
+            if not fresh:
+                _settle(self.out / DATABASE)
+                shutil.copyfile(self.out / DATABASE, work)
+            fn(str(work))
+            for r in results:
+                _replace(self.attempt / r, self.out / r)
+            if keep:
+                _settle(work)
+                os.replace(work, self.out / DATABASE)
+            _drop_db(work)
+
+        self.run(name, step)
+
     def clear(self) -> None:
+        shutil.rmtree(self.attempt, ignore_errors=True)
         for p in self.out.glob(".done-*"):
             p.unlink()
 
 
-def _match(executor, out: Path, db: str, names_by_seq: dict, conf: dict, log: str) -> None:
+DATABASE = "database.db"
+_SIDECARS = ("-wal", "-shm", "-journal")
+
+
+def _drop_db(db: Path) -> None:
+    for p in (db, *(db.with_name(db.name + s) for s in _SIDECARS)):
+        p.unlink(missing_ok=True)
+
+
+def _settle(db: Path) -> None:
+    """Fold SQLite's write-ahead log into the file (COLMAP's database runs in WAL mode), so
+    that the file alone holds the step's work before it is moved."""
+    import sqlite3
+
+    side = [db.with_name(db.name + s) for s in _SIDECARS]
+    if any(p.exists() for p in side):
+        con = sqlite3.connect(db)
+        try:
+            con.execute("PRAGMA wal_checkpoint(TRUNCATE)").fetchall()
+        finally:
+            con.close()  # the last connection's close removes the log and the shared memory
+    left = [p.name for p in side if p.exists()]
+    if left:
+        raise BuildError(f"{db}: SQLite left {', '.join(left)} beside the database; cannot move it into place")
+
+
+def _replace(src: Path, dst: Path) -> None:
+    """``src`` (a file or a folder) in place of ``dst``."""
+    if dst.is_dir() and not dst.is_symlink():
+        shutil.rmtree(dst)
+    os.replace(src, dst)
+
+
+def _match(executor, work: Path, db: str, names_by_seq: dict, conf: dict, log: str) -> None:
+    """Pairs, vocabulary tree and matches, all in the attempt folder ``work``."""
     pairs = sequential_pairs(names_by_seq, int(conf["overlap"]), bool(conf["quadratic_overlap"]))
-    atomic_write_bytes(out / "pairs.txt", "".join(f"{a} {b}\n" for a, b in pairs).encode())
+    atomic_write_bytes(work / "pairs.txt", "".join(f"{a} {b}\n" for a, b in pairs).encode())
     vocab = None
     if conf["loop_closure"]:
-        vocab = out / "vocab_tree.bin"
+        vocab = work / "vocab_tree.bin"
         with native_log(log):
             build_vocab_tree(Path(db), vocab, words=int(conf["vocab_words"]), seed=int(conf["seed"]),
                              threads=int(conf["num_threads"]))  # fmt: skip
         vocab = str(vocab)
-    executor.run(_match_task, db, str(out / "pairs.txt"), vocab, conf, log)
+    executor.run(_match_task, db, str(work / "pairs.txt"), vocab, conf, log)
 
 
 def _summary(out: Path, conf: dict, names_by_seq: dict, calibrated: bool, distorted) -> dict:
@@ -378,26 +451,36 @@ def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, ex
         for p in list(out.iterdir()) if out.exists() else []:
             shutil.rmtree(p) if p.is_dir() else p.unlink()
     out.mkdir(parents=True, exist_ok=True)
+    steps = _Steps(out, checkpoint or (lambda: None))
     if (out / "sfm.json").exists():
+        steps.clear()
         return out / "model"
     log = str(Path(log_dir or out) / "colmap.log")
-    steps = _Steps(out, checkpoint or (lambda: None))
     info = read_frames_json(frames_dir)
     image_dir = str(frames_dir / "images")
     names_by_seq, groups, calibrated = _camera_groups(info, conf)
-    db = str(out / "database.db")
-    steps.run("extract", lambda: executor.run(_extract_task, db, image_dir, groups, conf, log))
-    steps.run("match", lambda: _match(executor, out, db, names_by_seq, conf, log))
+    a = steps.attempt
+    steps.on_db("extract", lambda db: executor.run(_extract_task, db, image_dir, groups, conf, log), fresh=True)
+    steps.on_db("match", lambda db: _match(executor, a, db, names_by_seq, conf, log),
+                results=("pairs.txt", "vocab_tree.bin") if conf["loop_closure"] else ("pairs.txt",))  # fmt: skip
     # Self-calibrated models are undistorted afterwards: keep the raw one beside.
-    steps.run("map", lambda: atomic_write_json(out / "models.json", executor.run(
-        _map_task, db, image_dir, str(out / "_models"), conf, not calibrated, log,
-        "model" if calibrated else "model_distorted")))  # fmt: skip
+    kept = "model" if calibrated else "model_distorted"
+    steps.on_db("map", lambda db: atomic_write_json(a / "models.json", executor.run(
+        _map_task, db, image_dir, str(a / "_models"), conf, not calibrated, log, kept)),
+        keep=False, results=(kept, "models.json"))  # fmt: skip
     distorted = None
     if not calibrated:
-        steps.run("undistort", lambda: atomic_write_json(out / "distorted_cameras.json", executor.run(
-            _undistort_task, str(out / "model_distorted"), image_dir, str(out), tuple(info["size"]), log)))  # fmt: skip
+        steps.run("undistort", lambda: _undistort(executor, out, a, image_dir, tuple(info["size"]), log))
         distorted = json.loads((out / "distorted_cameras.json").read_text())["distorted_cameras"]
     summary = _summary(out, conf, names_by_seq, calibrated, distorted)
-    steps.clear()
     atomic_write_json(out / "sfm.json", summary)
+    steps.clear()
     return out / "model"
+
+
+def _undistort(executor, out: Path, work: Path, image_dir: str, out_hw, log: str) -> None:
+    """The undistort step: images and model written in the attempt folder, then moved."""
+    res = executor.run(_undistort_task, str(out / "model_distorted"), image_dir, str(work), out_hw, log)
+    atomic_write_json(work / "distorted_cameras.json", res)
+    for r in ("images", "model", "distorted_cameras.json"):
+        _replace(work / r, out / r)

@@ -263,6 +263,7 @@ def _mvs_workspace(out: Path, workspace: Path, model, frames, sources, key: str,
     if (mvs / "stereo").exists() and not (tag.is_file() and tag.read_text() == key and not overwrite):
         for sub in ("depth_maps", "normal_maps", "consistency_graphs"):
             shutil.rmtree(mvs / "stereo" / sub, ignore_errors=True)
+    _drop_cut_maps(mvs / "stereo")
     colmap_io.write_workspace(mvs, model.names, model.cameras, model.poses,
                               image_dir=workspace / "images", points=model.points,
                               observations=model.observations if model.observations else None,
@@ -270,6 +271,25 @@ def _mvs_workspace(out: Path, workspace: Path, model, frames, sources, key: str,
     colmap_io.write_configs(mvs, frames, sources)
     tag.write_text(key)
     return mvs
+
+
+def _drop_cut_maps(stereo: Path) -> None:
+    """Remove the depth and normal maps a kill cut short. COLMAP's PatchMatch writes them in
+    place and skips a frame whose two maps exist, so a resumed run would read a truncated one
+    (the CPU sweep writes atomically: nothing to do there)."""
+    for p in sorted(stereo.glob("*_maps/*.bin")):
+        with open(p, "rb") as f:
+            head = f.read(64)
+        dims = head.split(b"&")[:3]
+        try:
+            w, h, c = (int(d) for d in dims)
+            want = len(b"&".join(dims)) + 1 + 4 * w * h * c
+        except ValueError:
+            want = -1
+        if p.stat().st_size != want:
+            log.warning("%s: cut short by an interrupted run (%d bytes, %d expected): removed", p,
+                        p.stat().st_size, want)  # fmt: skip
+            p.unlink()
 
 
 def _write_masks(mvs: Path, mask_arrays) -> Path | None:
