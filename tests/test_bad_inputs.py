@@ -8,7 +8,9 @@ from __future__ import annotations
 import errno
 import io
 import json
+import logging
 import shutil
+import sys
 from pathlib import Path
 
 import laspy
@@ -159,19 +161,39 @@ def cases(b):
     ]
 
 
+class _RootToStderr(logging.StreamHandler):
+    """The root logger on the current ``sys.stderr``, as a host program's ``basicConfig`` puts
+    it: a library's own log line (laspy logs ``IoError: failed to fill whole buffer`` on a
+    truncated LAZ) then shows beside ours. The CLI shows its own ``uavid3d`` records itself."""
+
+    stream = property(lambda self: sys.stderr, lambda self, value: None)
+
+    def filter(self, record) -> bool:
+        return record.levelno >= logging.WARNING and not record.name.startswith("uavid3d")
+
+
 def test_every_command_on_bad_inputs_one_line_no_traceback(bad, capsys):
     failures = []
-    for argv, code, text in cases(bad):
-        rc = main(argv)
-        out = capsys.readouterr()
-        lines = [ln for ln in out.err.splitlines() if ln.startswith("uavid3d ")]
-        ok = rc == code and len(lines) == 1 and text in lines[0] and "Traceback" not in out.err
-        ok = ok and lines[0].startswith(f"uavid3d {argv[0]}: {'error' if code == 2 else 'failed'}: ")
-        if not ok:
-            failures.append(f"{' '.join(argv[:2])} ... -> rc {rc}, stderr {out.err.strip()[-400:]!r}, wanted {text!r}")
+    root, handler = logging.getLogger(), _RootToStderr()
+    root.addHandler(handler)
+    try:
+        for argv, code, text in cases(bad):
+            _one_case(argv, code, text, capsys, failures)
+    finally:
+        root.removeHandler(handler)
     assert not failures, "\n".join(failures)
     # The truncated LAZ was found before any stage ran.
     assert not (bad["d"] / "wd" / "build").exists()
+
+
+def _one_case(argv, code, text, capsys, failures) -> None:
+    rc = main(argv)
+    out = capsys.readouterr()
+    lines = out.err.splitlines()  # stderr is our one line: no library's own message beside it
+    ok = rc == code and len(lines) == 1 and text in lines[0] and "Traceback" not in out.err
+    ok = ok and lines[0].startswith(f"uavid3d {argv[0]}: {'error' if code == 2 else 'failed'}: ")
+    if not ok:
+        failures.append(f"{' '.join(argv[:2])} ... -> rc {rc}, stderr {out.err.strip()[-400:]!r}, wanted {text!r}")
 
 
 def test_recipes_check_lists_the_truncated_tile(bad, capsys):
@@ -227,3 +249,40 @@ def _command_raising(monkeypatch, exc) -> None:
         return p
 
     monkeypatch.setattr(cli, "build_parser", parser)
+
+
+def _read_only_run(ro: Path, argv: list[str]):
+    """``python -m uavid3d.cli ARGV`` in a private mount namespace where ``ro`` is a read-only
+    bind mount of itself (a real EROFS even for root, which file modes do not stop; the mount
+    is gone with the process). None when this machine does not allow it."""
+    import shutil as sh
+    import subprocess
+
+    if sh.which("unshare") is None or sh.which("mount") is None:
+        return None
+    script = 'mount --bind "$0" "$0" && mount -o remount,bind,ro "$0" || exit 97; shift; exec "$@"'
+    p = subprocess.run(["unshare", "--mount", "--propagation", "private", "sh", "-c", script, str(ro),
+                        "ignored", sys.executable, "-m", "uavid3d.cli", *argv],
+                       capture_output=True, text=True, timeout=120)  # fmt: skip
+    return None if p.returncode == 97 or "unshare:" in p.stderr else p
+
+
+def test_read_only_filesystem_is_one_line(bad, tmp_path):
+    """A work or output folder on a read-only file system, for real: exit 2, one line naming it."""
+    d, w = bad["d"], bad["world"]
+    ro = tmp_path / "ro"
+    (ro / "wd").mkdir(parents=True)
+    runs = [
+        (["build", str(d / "ok.yaml"), "--inputs", str(w), "--workdir", str(ro / "wd")], "wd: cannot write the work folder"),
+        (["synth", "tiny", "--out", str(ro / "world"), "--no-progress"], "world: Read-only file system"),
+        (["evaluate", "--data", str(w / "gt"), "--pred", str(w / "predictions" / "da-like"), "--methods",
+          "reference-lsq", "--out", str(ro / "ev"), "--quiet"], "ev: Read-only file system"),
+    ]  # fmt: skip
+    for argv, text in runs:
+        p = _read_only_run(ro, argv)
+        if p is None:
+            pytest.skip("no private read-only mount here (needs unshare and mount with CAP_SYS_ADMIN)")
+        lines = p.stderr.splitlines()
+        assert p.returncode == 2 and len(lines) == 1, (argv[0], p.returncode, p.stderr[-600:])
+        assert lines[0].startswith(f"uavid3d {argv[0]}: error: ") and text in lines[0] and "Read-only" in lines[0]
+    assert not any(ro.rglob("*.*"))  # nothing was written under it

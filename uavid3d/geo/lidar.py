@@ -4,7 +4,10 @@ header when the points are reprojected."""
 
 from __future__ import annotations
 
+import logging
 import os
+import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -18,6 +21,40 @@ LIDAR_EXTENSIONS = (".las", ".laz")
 
 # ``classes=GROUND``: ASPRS class 2, or every point of a chunk where none is classified ground.
 GROUND = "ground"
+
+
+class _DropErrors(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno < logging.ERROR
+
+
+_DROP, _QUIET_LOCK, _quiet_depth = _DropErrors(), threading.Lock(), 0
+
+
+@contextmanager
+def _laspy_errors_silenced():
+    """While our readers run, laspy's own ERROR records (``IoError: failed to fill whole
+    buffer`` logged as it gives up on a truncated LAZ) are dropped: the exception that follows
+    becomes our one :class:`InputError` line, and a host that shows the root logger (or
+    pytest's log capture) would print laspy's line beside it. Warnings still pass."""
+    global _quiet_depth
+    import laspy  # noqa: F401  (its loggers exist once it is imported)
+
+    loggers = [logging.getLogger(n) for n in sorted(logging.root.manager.loggerDict)
+               if n == "laspy" or n.startswith("laspy.")]  # fmt: skip
+    with _QUIET_LOCK:
+        _quiet_depth += 1
+        if _quiet_depth == 1:
+            for lg in loggers:
+                lg.addFilter(_DROP)
+    try:
+        yield
+    finally:
+        with _QUIET_LOCK:
+            _quiet_depth -= 1
+            if _quiet_depth == 0:
+                for lg in loggers:
+                    lg.removeFilter(_DROP)
 
 
 def _paths(paths) -> list:
@@ -51,7 +88,7 @@ def check_lidar_file(path) -> None:
     if not path.is_file():
         raise InputError(f"{path}: LiDAR file not found" + (" (a folder)" if path.is_dir() else ""))
     try:
-        with laspy.open(str(path)) as f:
+        with _laspy_errors_silenced(), laspy.open(str(path)) as f:
             h = f.header
             n = int(h.point_count)
             if not h.are_points_compressed:
@@ -123,7 +160,7 @@ def lidar_crs(path: str | Path):
     if not path.is_file():
         raise InputError(f"{path}: LiDAR file not found")
     try:
-        with laspy.open(str(path)) as f:
+        with _laspy_errors_silenced(), laspy.open(str(path)) as f:
             return _header_crs(f.header)
     except Exception as e:  # laspy, lazrs (a RuntimeError), OSError
         raise InputError(f"{path}: not a readable LAS/LAZ file ({type(e).__name__}: {e})") from None
@@ -144,7 +181,7 @@ def lidar_bounds(paths, *, to_crs=None, las_crs=None) -> tuple[np.ndarray, np.nd
     mins, maxs = [], []
     for p in _paths(paths):
         try:
-            with laspy.open(str(p)) as f:
+            with _laspy_errors_silenced(), laspy.open(str(p)) as f:
                 lo, hi = np.asarray(f.header.mins, np.float64), np.asarray(f.header.maxs, np.float64)
                 t = None if to_crs is None else _to_world(p, f.header, las_crs, to_crs)
         except InputError:
@@ -179,7 +216,7 @@ def read_lidar(paths, *, shift=(0.0, 0.0, 0.0), bbox=None, classes=None, height_
     pts, cls = [], []
     for p in _paths(paths):
         try:
-            with laspy.open(str(p)) as f:
+            with _laspy_errors_silenced(), laspy.open(str(p)) as f:
                 t = None if to_crs is None else _to_world(p, f.header, las_crs, to_crs)
                 if t is None and bbox is not None and _outside(f.header, shift, bbox):
                     continue
