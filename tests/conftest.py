@@ -18,6 +18,13 @@ def tiny_world(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def small_world(tmp_path_factory):
+    """The tiny world rendered larger (192x384, 12 frames per sequence): enough texture for the
+    orbit and the forward pass over area a to match, and a forward pass long enough for SfM."""
+    return generate_world("tiny", tmp_path_factory.mktemp("synth") / "tiny-192", size=(192, 384), frames=12)
+
+
+@pytest.fixture(scope="session")
 def tiny_recipe(tiny_world):
     from uavid3d.builder.recipe import load_recipe
 

@@ -22,13 +22,6 @@ from uavid3d.builder.recipe import load_recipe, load_recipes
 from uavid3d.perf.compare import compare_to_gt
 
 
-@pytest.fixture(scope="module")
-def small_world(tmp_path_factory):
-    """The tiny world rendered larger (192x384, 12 frames per sequence): enough texture for the
-    orbit and the forward pass over area a to match, and a forward pass long enough for SfM."""
-    return generate_world("tiny", tmp_path_factory.mktemp("synth") / "tiny-192", size=(192, 384), frames=12)
-
-
 def test_propose_keeps_places_apart_on_textures(tmp_path):
     """Three 'sequences' cut from two unrelated textures: the two from the same texture are
     one scene, the third its own."""
@@ -115,7 +108,8 @@ def test_self_calibrating_build_publishes_undistorted_pinhole(small_world, tmp_p
     recipe = next(r for r in load_recipes(TINY_RECIPE, inputs=small_world) if r.scene == "tiny-b")
     recipe.camera = None
     recipe.frames.size = [192, 384]
-    res = run_build(recipe, tmp_path / "w")
+    # About the camera model only: a self-calibrated 12-frame pass may miss the geometry gate.
+    res = run_build(recipe, tmp_path / "w", accept_qa=True)
     sfm = res.stages["sfm"]["summary"]
     assert sfm["registered"] == 12
     scene = read_scene(res.manifest.parent, check=True)

@@ -94,8 +94,8 @@ def test_srt_georeferences_the_build_as_well_as_the_csv(srt_flight, tmp_path):
     stated = {"crs": "EPSG:4326", "vertical_datum": "ellipsoidal", "height_offset_m": -45.3}
     csv = _recipe(srt_flight, {"files": "flightlog/{sequence}.csv", **stated})
     srt = _recipe(srt_flight, {"files": "flightlog/{sequence}.SRT", **stated})
-    run_build(csv, tmp_path / "csv", until="georeg")
-    run_build(srt, tmp_path / "srt", until="georeg")
+    run_build(csv, tmp_path / "csv", until="georeg", accept_qa=True)  # parity, not the gate
+    run_build(srt, tmp_path / "srt", until="georeg", accept_qa=True)
     g_csv = _georeg(tmp_path / "csv")
     g_srt = _georeg(tmp_path / "srt")
     i_csv, i_srt = g_csv["init"], g_srt["init"]
@@ -110,10 +110,10 @@ def test_srt_georeferences_the_build_as_well_as_the_csv(srt_flight, tmp_path):
     # The final camera centres. Without GCPs the horizontal position rests on the GPS (0.8 m
     # noise plus a random walk) and on a LiDAR fit of ~100 SfM points over flat ground, which
     # the flight-log positions hold at 3 m (refine_sigma_flightlog_m): the two builds, whose
-    # inputs differ only by the SRT's rounding, may settle in fits up to that far apart, and
-    # both stay within twice it of the truth (before the fix 13.5 m with the CSV and 7.8 m with
-    # the SRT here, 31 m and 1130 m on the 4-frame flight: the LiDAR-only refinement stepped
-    # along directions flat ground does not measure).
+    # inputs differ only by the SRT's rounding, settle up to ~1 m apart, both within ~2 m of the
+    # truth (1.64 / 1.87 m; 3.6 / 3.9 m with a point-to-point ICP after the GPS start, 13.5 /
+    # 7.8 m before the anchored refinement, whose LiDAR-only version stepped along directions
+    # flat ground does not measure).
     gt = _gt_centres(srt_flight / "gt" / "tiny-a")
     c_csv, c_srt = _centres(tmp_path / "csv"), _centres(tmp_path / "srt")
     assert sorted(c_csv) == sorted(c_srt) and len(c_csv) >= 8
@@ -122,8 +122,8 @@ def test_srt_georeferences_the_build_as_well_as_the_csv(srt_flight, tmp_path):
     e_srt = np.median([np.linalg.norm(c_srt[k] - gt[k]) for k in c_srt])
     print(f"camera centres vs truth: median {e_csv:.2f} m (CSV), {e_srt:.2f} m (SRT); "
           f"SRT vs CSV: max {max(between):.2f} m")
-    assert max(between) < 3.0
-    assert e_csv < 6.0 and e_srt < 6.0
+    assert max(between) < 2.0
+    assert e_csv < 3.0 and e_srt < 3.0  # 1.64 / 1.87 m measured (no ICP after a GPS start)
     for g in (g_csv, g_srt):
         assert "rejected" not in g["icp"]["levels"][-1]  # the refinement improved its cost
         assert g["residuals"]["sfm_to_lidar_stable"]["median_m"] < 2.5
@@ -163,3 +163,26 @@ def _georeg(wd, scene="tiny-a"):
 def test_load_recipe_reads_the_shipped_tiny_recipe_unchanged():
     r = load_recipe(TINY_RECIPE, scene="tiny-a")
     assert dataclasses.asdict(r.georef.flightlog)["vertical_datum"] == "ellipsoidal"
+
+
+def test_flight_log_start_of_a_near_straight_8_frame_flight(tmp_path):
+    """Issue 15: 8 frames of the tiny world, flight log only, stopped with "the reconstruction sits
+    +83.7 m above the LiDAR": 8 positions along 20 m, wiggling sideways by about the GPS noise,
+    gave a Sim3 that turned the model upside down (cameras looking up). The start now comes from
+    the line and the ground plane, oriented by the viewing directions."""
+    import pycolmap
+
+    from uavid3d.builder.pipeline import run_build
+
+    world = generate_world("tiny", tmp_path / "tiny", frames=8)
+    recipe = _recipe(world, {"files": "flightlog/{sequence}.csv", "crs": "EPSG:4326",
+                             "vertical_datum": "ellipsoidal", "height_offset_m": -45.3})  # fmt: skip
+    run_build(recipe, tmp_path / "wd", until="georeg", accept_qa=True)  # the start, not the gate
+    init = _georeg(tmp_path / "wd")["init"]
+    assert init["method"] == "flightlog" and init["frames"] >= 8 and init["degenerate_line"]
+    assert abs(init["median_dz_to_lidar_m"]) < 5.0
+    rec = pycolmap.Reconstruction(str(tmp_path / "wd" / "build" / "tiny-a" / "georeg" / "model"))
+    looks = [im.cam_from_world().rotation.matrix()[2][2] for im in rec.images.values() if im.has_pose]
+    assert max(looks) < -0.3  # every camera looks down (the synthetic camera: ~55 deg below the horizon)
+    gt, c = _gt_centres(world / "gt" / "tiny-a"), _centres(tmp_path / "wd")
+    assert np.median([np.linalg.norm(c[k] - gt[k]) for k in c]) < 6.0

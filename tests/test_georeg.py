@@ -8,6 +8,8 @@ import numpy as np
 import pycolmap
 import pyproj
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from uavid3d.builder.georeg_init import align_line
 from uavid3d.builder.icp import (
@@ -177,3 +179,90 @@ def test_flightlog_reader(tmp_path):
     p.write_text("when,where\n1,2\n")
     with pytest.raises(InputError, match=f"{p}: flight log needs"):
         read_flightlog(p)
+
+
+# -- the flight-log start on a near-straight line (issue 15: a tiny 8-frame build came out upside
+# down, 84 m above the LiDAR: the Sim3 of the positions fixed the roll about the line from GPS
+# noise; the line + ground-plane construction orients it from the cameras' viewing directions).
+def _line_world(rng, depression_deg, heading_deg, reverse, n=8, length=20.0):
+    """Cameras on a 20 m flight line wiggling sideways by about the GPS noise (the tiny world's
+    flight: too straight for the positions to fix the roll, not straight enough for the old
+    singular-value test), 45 m above flat ground, looking down at ``depression_deg``."""
+    x = np.linspace(-length / 2, length / 2, n)[::-1 if reverse else 1]
+    c = np.c_[x, rng.normal(0, 0.5, n), 45 + rng.normal(0, 0.3, n)]
+    d, h = np.radians(depression_deg), np.radians(heading_deg)
+    v = np.tile([np.cos(d) * np.cos(h), np.cos(d) * np.sin(h), -np.sin(d)], (n, 1))
+    g = np.c_[rng.uniform(-60, 60, (300, 2)), rng.normal(0, 0.3, 300)]
+    return c, c + rng.normal(0, 0.8, c.shape), v, g
+
+
+def _tilt_deg(M, true) -> float:
+    """Angle between the world up the estimate gives the model and the true one."""
+    up = [sim3_from_matrix(T)[1].T @ [0.0, 0.0, 1.0] for T in (M, true)]
+    up = [u / np.linalg.norm(u) for u in up]
+    return float(np.degrees(np.arccos(np.clip(up[0] @ up[1], -1, 1))))
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**32 - 1), scale=st.floats(0.2, 5.0), depression=st.floats(35, 90),
+       heading=st.floats(-180, 180), reverse=st.booleans())  # fmt: skip
+def test_flightlog_start_on_a_near_straight_line_is_upright(seed, scale, depression, heading, reverse):
+    from scipy.spatial.transform import Rotation
+
+    from uavid3d.builder.georeg_init import flightlog_similarity
+
+    rng = np.random.default_rng(seed)
+    true = sim3_matrix(scale, Rotation.random(random_state=rng).as_matrix(), rng.normal(0, 50, 3))
+    Minv = np.linalg.inv(true)
+    c, gps, v, g = _line_world(rng, depression, heading, reverse)
+    cm, gm, vm = c @ Minv[:3, :3].T + Minv[:3, 3], g @ Minv[:3, :3].T + Minv[:3, 3], v @ Minv[:3, :3].T
+    M, rep = flightlog_similarity(cm, gps, vm, gm, 6.0)
+    R = sim3_from_matrix(M)[1]
+    # Upright: the cameras look down and the ground is below them; the tilt is what 0.8 m of GPS
+    # noise leaves of a 20 m line's pitch (std ~2 deg; the positions' Sim3 alone: 17 of 300
+    # draws upside down, 83 off by more than 10 deg), the scale what it leaves of the line's
+    # length over 8 positions (std ~4 %).
+    assert np.mean(vm @ R.T, axis=0)[2] < 0
+    assert np.median(gm @ M[:3, :3].T + M[:3, 3], axis=0)[2] < np.min(gps[:, 2]) - 30
+    assert _tilt_deg(M, true) < 10.0 and abs(sim3_from_matrix(M)[0] / scale - 1) < 0.2
+    assert rep["degenerate_line"]
+
+
+def test_flightlog_start_keeps_the_sim3_of_a_wide_flight():
+    """A 100 m flight with 60 m of cross-track extent fixes the roll from the positions alone."""
+    from scipy.spatial.transform import Rotation
+
+    from uavid3d.builder.georeg_init import flightlog_similarity
+
+    rng = np.random.default_rng(3)
+    true = sim3_matrix(2.0, Rotation.random(random_state=3).as_matrix(), np.array([10.0, -20.0, 5.0]))
+    Minv = np.linalg.inv(true)
+    c, gps, v, g = _line_world(rng, 60, 0, False, n=20, length=100.0)
+    c[:, 1] += 60 * np.sin(np.linspace(0, np.pi, 20))
+    gps[:, 1] += 60 * np.sin(np.linspace(0, np.pi, 20))
+    cm, gm, vm = c @ Minv[:3, :3].T + Minv[:3, 3], g @ Minv[:3, :3].T + Minv[:3, 3], v @ Minv[:3, :3].T
+    M, rep = flightlog_similarity(cm, gps, vm, gm, 6.0)
+    assert not rep["degenerate_line"] and rep["roll_std_rad"] < 0.02
+    assert _tilt_deg(M, true) < 2.0
+
+
+def test_align_line_takes_up_from_the_viewing_directions():
+    """Cameras 30 m above a ridge, 100 m behind its edge, looking 35 deg down at the slope that
+    falls at 20 deg beyond it (the SfM points lie on the slope only): the cameras are below the
+    plane through the points' median, so that side test turns the model upside down; the
+    viewing directions do not."""
+    rng = np.random.default_rng(0)
+    n = 8
+    c = np.c_[np.linspace(-110, -90, n), np.zeros(n), np.full(n, 30.0)]
+    x = rng.uniform(0, 300, 400)
+    g = np.c_[x, rng.uniform(-80, 80, 400), -x * np.tan(np.radians(20)) + rng.normal(0, 0.3, 400)]
+    v = np.tile([np.cos(np.radians(35)), 0, -np.sin(np.radians(35))], (n, 1))
+    gps = c + rng.normal(0, 0.3, c.shape)
+
+    def upright(M):
+        R = sim3_from_matrix(M)[1]
+        below = np.median(g @ M[:3, :3].T + M[:3, 3], axis=0)[2] < 0  # under cameras at 30 m
+        return bool(np.mean(v @ R.T, axis=0)[2] < 0 and below)
+
+    assert upright(align_line(c, gps, g, v))
+    assert not upright(align_line(c, gps, g))  # the side of the median: upside down

@@ -25,6 +25,10 @@ georef:
   flightlog: {files: "flightlog/{sequence}.csv", crs: "EPSG:4326", vertical_datum: ellipsoidal, height_offset_m: -45.3}
   # The LiDAR is older than the video: align on ground (2) and buildings (6) only.
   lidar: {files: ["lidar/*.laz", "lidar/*.las"], vertical_datum: DHHN2016, classes: [2, 6]}
+  # Geometry gate: a 96x192 pixel covers ~0.4 m of ground at the preset's 45 m AGL (4x the
+  # demo's), so the bounds are wider than the defaults: 0.75 m of LiDAR offset, GCP residuals
+  # up to ~2.5 px on the ground (docs/conventions.md, "Geometry QA").
+  qa: {lidar_offset_m: 0.75, gcp_rmse_m: 1.0}
 sparse: {min_track_length: 3, max_reproj_error: 1.5}
 depth_range: [30.0, 150.0]
 gdem: {files: ["gdem/*.tif"], vertical_datum: ellipsoidal, vertical_offset_m: -45.3}

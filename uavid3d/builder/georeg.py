@@ -36,6 +36,7 @@ Outputs: ``model/`` (COLMAP binary in world coordinates), ``georeg.json``, ``inl
 
 from __future__ import annotations
 
+import dataclasses
 import io
 import json
 from pathlib import Path
@@ -48,7 +49,10 @@ from ..geo.gcp import read_gcp_file
 from ..geo.lidar import lidar_bounds, lidar_crs, read_lidar
 from ..mvs.qa import distance_stats
 from ..store import atomic_write_bytes, atomic_write_json
+from . import georeg_qa
+from .georeg_ba import gcp_bundle_adjustment
 from .georeg_init import flightlog_init, gcp_init
+from .georeg_qa import QA_DEFAULTS
 from .icp import (
     apply_sim3,
     lidar_normals,
@@ -71,6 +75,7 @@ PRESETS = {
         "icp_max_corr_factor": 2.5,
         "icp_iterations": 40,
         "icp_max_scale_change": 0.05,
+        "icp_after_flightlog": False,
         "refine_scale": True,
         "refine_dists_m": [2.0, 1.0, 0.5],
         "refine_sigma_lidar_m": 0.1,
@@ -80,6 +85,8 @@ PRESETS = {
         "refine_sigma_flightlog_m": [3.0, 3.0, 10.0],
         "refine_voxel_m": 1.0,
         "refine_max_scale_change": 0.02,
+        # The final bundle adjustment held by the GCPs (georeg_ba): Cauchy loss scale.
+        "ba_loss_scale_px": 1.0,
         **_POINTS,
         "gcp_ransac_m": 1.0,
         "flightlog_ransac_m": 6.0,
@@ -150,6 +157,8 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, out: Path, overwri
         run.report["note"] = "no georeferencing: SfM frame, arbitrary scale"
     else:
         M = run.georeference(xyz)
+        run.rec.transform(pycolmap_sim3(M))
+        run.check_geometry(ids)
     _write(out, run.rec, M, ids, run.report)
     return out / "georeg.json"
 
@@ -160,6 +169,7 @@ class _Run:
     def __init__(self, conf, recipe, tick, say):
         self.conf, self.recipe, self.tick, self.say = conf, recipe, tick, say
         self.gcp_pts = self.fl_pts = None
+        self.icp_scale_change = None
 
     def select_points(self) -> tuple[np.ndarray, np.ndarray]:
         """SfM points that qualify for alignment (and, later, for sparse depth): long enough
@@ -182,11 +192,17 @@ class _Run:
         M = self.initial_alignment()
         start = apply_sim3(M, xyz)
         L, C, stable, tree_all = self.lidar_near(start)
+        self._L, self._C = L, C
         src_ok = self.check_start(start, L, stable, tree_all)
-        T, levels = self.icp(xyz[src_ok], L[stable], M)
+        if self.report["init"]["method"] == "flightlog" and not self.conf["icp_after_flightlog"]:
+            # Point-to-point ICP from a GPS start on flat ground took 0.7-5 m starts to 3-10 m
+            # (tiny, 10 frames, 8 scenes); the anchored refinement alone ended at ~1.5 m.
+            T, levels = M, [{"skipped": "scaled ICP after a flight-log start (icp_after_flightlog: false)"}]
+        else:
+            T, levels = self.icp(xyz[src_ok], L[stable], M)
         M = self.refine(xyz[src_ok], L[stable], T, levels, src_ok, stable)
         self.residuals(M, xyz, src_ok, L, stable, tree_all)
-        self.report["agl_m"] = self.agl(M, L, C)
+        self.lidar_stable = L[stable]
         return M
 
     def initial_alignment(self) -> np.ndarray:
@@ -279,7 +295,8 @@ class _Run:
         # Point-to-plane residuals alone shrink with the scale (a cloud collapsed onto one plane
         # fits perfectly): the scale is refined only where GCPs hold it.
         with_scale = bool(conf["refine_scale"]) and gcp and gsrc is not None and len(gsrc) >= 3
-        M, ref = robust_refine(src, Ls, lidar_normals(Ls), T, gcp_src=gsrc, gcp_tgt=gtgt,
+        self.lidar_stable_normals = lidar_normals(Ls)
+        M, ref = robust_refine(src, Ls, self.lidar_stable_normals, T, gcp_src=gsrc, gcp_tgt=gtgt,
                                dists=conf["refine_dists_m"], sigma_lidar=conf["refine_sigma_lidar_m"],
                                sigma_gcp=conf["refine_sigma_gcp_m" if gcp else "refine_sigma_flightlog_m"],
                                voxel=conf["refine_voxel_m"], scale=with_scale,
@@ -349,13 +366,63 @@ class _Run:
             agl[rec.images[iid].name] = float(c[2] - np.median(ground[nb, 2])) if nb else None
         return agl
 
+    def check_geometry(self, ids) -> None:
+        """Per-sequence residuals of the world-frame model; sequences out of bounds split off
+        and re-aligned on their own; the GCP bundle adjustment; the final figures and the
+        gate's verdict (``report["qa"]``; the runner refuses to publish a failed one)."""
+        from scipy.spatial import cKDTree
+
+        g, q = self.recipe.georef, self._qa_inputs(ids)
+        limits = {**QA_DEFAULTS, **{k: v for k, v in dataclasses.asdict(g.qa).items() if v is not None}}
+        first, _ = georeg_qa.residuals(self.rec, q)
+        actions = {}
+        for seq, bad in georeg_qa.gate(first, limits).items():
+            if bad and len(first) > 1:
+                actions[seq] = {"before": first[seq], "failed": bad,
+                                **georeg_qa.split_and_realign(self.rec, seq, q, self.conf)}  # fmt: skip
+                self.say(f"{seq}: {'; '.join(bad)} -> {actions[seq]['action']}")
+        ba = gcp_bundle_adjustment(self.rec, q.gcps, min_gcps=int(limits["min_gcps"]),
+                                   loss_scale_px=self.conf["ba_loss_scale_px"])  # fmt: skip
+        if ba["ran"]:
+            self.say(f"GCP bundle adjustment: {ba['gcps']} GCPs, cameras moved {ba['camera_shift_median_m']:.3f} m (median)")
+        q.tree = q.tree if isinstance(q.tree, cKDTree) else cKDTree(q.lidar)
+        per_seq, frames = georeg_qa.residuals(self.rec, q)
+        failures = {k: v for k, v in georeg_qa.gate(per_seq, limits).items() if v}
+        self.report["qa"] = {"thresholds": limits, "sequences": per_seq, "repairs": actions, "bundle_adjustment": ba,
+                             "passed": not failures, "failures": failures}  # fmt: skip
+        self.report["frame_quality"] = georeg_qa.frame_quality(frames)
+        self.report["agl_m"] = self.agl_world()
+        for seq, bad in failures.items():
+            self.say(f"QA FAILED {seq}: {'; '.join(bad)}")
+
+    def _qa_inputs(self, ids) -> georeg_qa.QaInputs:
+        from scipy.spatial import cKDTree
+
+        from .georeg_init import flightlog_positions, gcp_observations
+
+        g, rec = self.recipe.georef, self.rec
+        seq_of = {str(Path(f["image"]).relative_to("images")): f["sequence"] for f in self.frames_info["frames"]}
+        gcps = {}
+        if g.gcp is not None:
+            obs, _ = gcp_observations(read_gcp_file(self.recipe.resolve(g.gcp.file)), rec, self.frames_info,
+                                      self.sfm_info)  # fmt: skip
+            off = np.array([0.0, 0.0, g.gcp.height_offset_m or 0.0])
+            gcps = {n: [(uv, im.image_id, v[0][3]["geo"] - self.shift + off) for uv, im, _, _ in v]
+                    for n, v in obs.items()}  # fmt: skip
+        fl = flightlog_positions(self.recipe, rec, self.frames_info, self.shift) if g.flightlog is not None else {}
+        return georeg_qa.QaInputs(self.lidar_stable, self.lidar_stable_normals, cKDTree(self.lidar_stable),
+                                  gcps, fl, np.asarray(ids), seq_of)  # fmt: skip
+
+    def agl_world(self) -> dict:
+        """AGL of the final (world-frame) cameras over the LiDAR ground."""
+        return self.agl(np.eye(4), self._L, self._C)
+
 
 def _write(out: Path, rec, M, inlier_ids, report) -> None:
-    """The model in world coordinates, inliers.npy and georeg.json (last)."""
+    """The model (already in world coordinates), inliers.npy and georeg.json (last)."""
     s, R, t = sim3_from_matrix(M)
     report["sim3"] = {"scale": s, "rotation": R.tolist(), "translation": t.tolist(), "matrix": M.tolist(),
                       "maps": "SfM model -> world (CRS minus global_shift)"}  # fmt: skip
-    rec.transform(pycolmap_sim3(M))
     (out / "model").mkdir(exist_ok=True)
     rec.write_binary(str(out / "model"))
     buf = io.BytesIO()

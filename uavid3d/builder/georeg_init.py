@@ -14,7 +14,12 @@ from ..geo.flightlog import read_flight_log
 from ..geo.gcp import GcpFile
 from .icp import sim3_matrix, sim3_to_matrix
 
-__all__ = ["gcp_init", "flightlog_init", "align_line"]
+__all__ = ["gcp_init", "gcp_observations", "flightlog_positions", "flightlog_init", "flightlog_similarity",
+           "align_line"]
+
+# The flight-log Sim3 is kept only where it pins the roll about the flight line to ~3 deg (GPS
+# noise over the cameras' cross-track spread); elsewhere the ground plane gives the roll.
+MAX_ROLL_STD_RAD = 0.05
 
 
 def _match_image(name: str, frames: list[dict]) -> list[dict]:
@@ -28,9 +33,10 @@ def _match_image(name: str, frames: list[dict]) -> list[dict]:
     return hits
 
 
-def gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, height_offset):
-    import pycolmap
-
+def gcp_observations(gcps: GcpFile, rec, frames_info, sfm_info) -> tuple[dict[str, list], dict]:
+    """Each GCP's observations in the registered frames: ``{name: [(uv, image, camera, row)]}``
+    with ``uv`` in output (model) pixels, and the counts of rows that matched no sampled frame
+    or an unregistered one."""
     from ..camera import from_pycolmap
     from .frames import camera_from_json, source_to_output_pixels
 
@@ -59,6 +65,13 @@ def gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, heigh
             dist = camera_from_json(sfm_info["distorted_cameras"][str(sfm_info["image_camera"][iname])])
         uv = source_to_output_pixels(frames_info["sequences"][f["sequence"]], r["uv"], dist, from_pycolmap(cam))[0]
         obs.setdefault(r["name"], []).append((uv, im, cam, r))
+    return obs, report
+
+
+def gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, height_offset):
+    import pycolmap
+
+    obs, report = gcp_observations(gcps, rec, frames_info, sfm_info)
     names, src, tgt, per = [], [], [], []
     topt = pycolmap.EstimateTriangulationOptions()
     topt.ransac.max_error = np.radians(0.5)  # angular, ~4 px at 512x1024
@@ -104,13 +117,12 @@ def gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, heigh
     return M, report
 
 
-def flightlog_init(recipe, conf, rec, frames_info, shift):
-    """Camera centres -> GPS positions, robust to a straight flight line."""
-    import pycolmap
-
+def flightlog_positions(recipe, rec, frames_info, shift) -> dict[str, np.ndarray]:
+    """The flight log's position (scene CRS minus ``shift``) of each registered image, by image
+    name: rows naming the frame's file, else interpolated at the frame's index or time."""
     fl = recipe.georef.flightlog
     tf = None
-    src, tgt = [], []
+    out: dict[str, np.ndarray] = {}
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     frames_by_seq: dict[str, list[dict]] = {}
     for f in frames_info["frames"]:
@@ -138,8 +150,8 @@ def flightlog_init(recipe, conf, rec, frames_info, shift):
                           else (log["time"] - fl.time_offset_s, np.argsort(log["time"])))  # fmt: skip
             key, kpos = key[order], pos[order]
         for f in frames_by_seq.get(seq.name, []):
-            im = by_name.get(str(Path(f["image"]).relative_to("images")))
-            if im is None:
+            iname = str(Path(f["image"]).relative_to("images"))
+            if iname not in by_name:
                 continue
             g = by_file.get(Path(f["source"].split("#")[0]).name) if "#" not in f["source"] else None
             if g is None and key is not None:
@@ -147,47 +159,85 @@ def flightlog_init(recipe, conf, rec, frames_info, shift):
                 if k is None or k < key[0] or k > key[-1]:
                     continue
                 g = np.array([np.interp(k, key, kpos[:, j]) for j in range(3)])
-            if g is None:
-                continue
-            src.append(im.projection_center())
-            tgt.append(g)
+            if g is not None:
+                out[iname] = g
+    return out
+
+
+def flightlog_init(recipe, conf, rec, frames_info, shift):
+    """Camera centres -> GPS positions, robust to a straight flight line."""
+    pos = flightlog_positions(recipe, rec, frames_info, shift)
+    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    src = [by_name[n].projection_center() for n in pos]
+    tgt = list(pos.values())
     if len(src) < 3:
         return None, {"error": f"only {len(src)} registered frames have a flight-log position"}
     src, tgt = np.array(src), np.array(tgt)
+    views = np.array([by_name[n].cam_from_world().rotation.matrix()[2] for n in pos])  # optical axes
+    pts = np.array([p.xyz for p in rec.points3D.values()])
+    M, report = flightlog_similarity(src, tgt, views, pts, float(conf["flightlog_ransac_m"]))
+    return M, {"frames": len(src), **report, "_src": src, "_tgt": tgt}
+
+
+def flightlog_similarity(src, tgt, views, ground, ransac_m: float) -> tuple[np.ndarray, dict]:
+    """Similarity (4x4) from camera centres ``src`` (N, 3, model) to flight-log positions
+    ``tgt`` (N, 3, world, z up): the positions' robust Sim3 where it fixes the roll about the
+    flight line, else :func:`align_line` (``views``: (N, 3) optical axes, model frame).
+
+    Only the cameras' cross-track spread measures that roll: with GPS noise sigma (from the
+    Sim3's residuals) and the cross-track singular value ``s * sv[1]`` (metres), its standard
+    error is about ``sigma / (s * sv[1])``. A near-straight line wiggling sideways by about the
+    GPS noise leaves it to chance (8 frames of the tiny world came out upside down, cameras
+    looking up, 84 m above the LiDAR); the Sim3 must also leave the cameras looking down."""
+    import pycolmap
+
     sv = np.linalg.svd(src - src.mean(0), compute_uv=False)
-    degenerate = bool(sv[1] < 0.05 * sv[0])
-    report = {"frames": len(src), "degenerate_line": degenerate, "_src": src, "_tgt": tgt}
-    if not degenerate:
+    report: dict = {"degenerate_line": bool(sv[1] < 0.05 * sv[0])}
+    if not report["degenerate_line"]:
         ro = pycolmap.RANSACOptions()
-        ro.max_error = float(conf["flightlog_ransac_m"])
+        ro.max_error = ransac_m
         ro.random_seed = 0
         sim = pycolmap.estimate_sim3d_robust(src, tgt, ro)
-        if sim is not None and "tgt_from_src" in sim:
-            return sim3_to_matrix(sim["tgt_from_src"]), report
-        report["note"] = "robust Sim3 failed; used the line + ground-plane construction"
-    pts = np.array([p.xyz for p in rec.points3D.values()])
-    return align_line(src, tgt, pts), report
+        if sim is None or "tgt_from_src" not in sim:
+            report["note"] = "robust Sim3 failed; used the line + ground-plane construction"
+            return align_line(src, tgt, ground, views), report
+        M = sim3_to_matrix(sim["tgt_from_src"])
+        s = float(np.cbrt(np.linalg.det(M[:3, :3])))
+        res = src @ M[:3, :3].T + M[:3, 3] - tgt
+        sigma = float(np.sqrt((res**2).sum() / max(3 * len(src) - 7, 1)))
+        report["roll_std_rad"] = roll_std = sigma / max(s * sv[1], 1e-12)
+        down = float(np.mean(views, axis=0) @ M[:3, :3].T[:, 2]) < 0
+        if roll_std <= MAX_ROLL_STD_RAD and down:
+            return M, report
+        report["degenerate_line"] = True
+        report["note"] = (f"the flight-log Sim3 leaves the roll about the line to the GPS noise (+-{np.degrees(roll_std):.0f}"
+                          f" deg{'' if down else ', cameras looking up'}); used the line + ground-plane construction")  # fmt: skip
+    return align_line(src, tgt, ground, views), report
 
 
-def align_line(src: np.ndarray, tgt: np.ndarray, ground: np.ndarray) -> np.ndarray:
+def align_line(src: np.ndarray, tgt: np.ndarray, ground: np.ndarray, views: np.ndarray | None = None) -> np.ndarray:
     """Similarity (4x4) from camera centres ``src`` (N, 3, model frame) to positions ``tgt``
     (N, 3, world, z up) on a straight flight line, where the roll about the line is free: the
     line direction and scale come from the trajectories, the roll from the model's ground
-    (``ground``: (M, 3) model points) whose plane normal is mapped to world up, on the side of
-    the cameras."""
+    (``ground``: (M, 3) model points) whose plane normal is mapped to world up. Up is the side
+    the cameras look away from (``views``: (N, 3) optical axes, model frame; a UAV camera looks
+    down, nadir or oblique); without them, the side of the cameras' centroid."""
     cs, cg = src.mean(0), tgt.mean(0)
     _, _, Vs = np.linalg.svd(src - cs)
     _, _, Vg = np.linalg.svd(tgt - cg)
     ds, dg = Vs[0], Vg[0]
     if np.dot((src - cs) @ ds, (tgt - cg) @ dg) < 0:
         dg = -dg
-    scale = float(np.std((tgt - cg) @ dg) / np.std((src - cs) @ ds))
+    # The slope of the positions along the line on the centres along it: GPS noise in ``tgt``
+    # scatters it but, unlike a ratio of spreads, does not inflate it.
+    along_s, along_t = (src - cs) @ ds, (tgt - cg) @ dg
+    scale = float(np.dot(along_s, along_t) / np.dot(along_s, along_s))
     med = np.median(ground, axis=0)
     r = np.linalg.norm(ground - med, axis=1)
     _, _, Vp = np.linalg.svd(ground[r <= np.percentile(r, 90)] - med)
     n = Vp[2]
-    if np.dot(cs - med, n) < 0:  # the cameras are above the ground
-        n = -n
+    if (np.mean(views, axis=0) @ n > 0) if views is not None else (np.dot(cs - med, n) < 0):
+        n = -n  # the cameras look down at the ground, from above it
 
     def frame(a, b):
         u2 = b - np.dot(b, a) * a

@@ -54,12 +54,12 @@ from .. import records
 from ..errors import InputError
 from ..store import atomic_write_json
 from ..versions import versions
-from .common import TOOLS
+from .common import TOOLS, BuildError
 from .inputs import require_inputs
 from .recipe import Recipe
 
 __all__ = ["Stage", "STAGES", "register_stage", "Build", "run_build", "workdir_lock",
-           "stage_names", "KillHook", "BuildResult"]  # fmt: skip
+           "stage_names", "KillHook", "BuildResult", "QaRefused"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +84,9 @@ class Stage:
     volatile: tuple[str, ...] = ()
     # Stages read when registered (publish reads dense labels once a dense stage exists).
     optional_deps: tuple[str, ...] = ()
+    # A quality gate on the stage's (valid) output: the failures, one line each; the build
+    # stops there unless it runs with accept_qa (the stage's output is kept either way).
+    gate: Callable[[Build], list[str]] | None = None
 
     def inputs(self) -> tuple[str, ...]:
         return self.deps + tuple(d for d in self.optional_deps if d in STAGES)
@@ -179,8 +182,9 @@ class BuildResult:
 class Build:
     """What a stage's ``run`` sees: the recipe, the folders, the executor, the hooks."""
 
-    def __init__(self, recipe: Recipe, workdir: Path, executor, kill: KillHook):
+    def __init__(self, recipe: Recipe, workdir: Path, executor, kill: KillHook, accept_qa: bool = False):
         self.recipe = recipe
+        self.accept_qa = accept_qa
         self.workdir = Path(workdir).resolve()
         self.root = self.workdir / "build" / recipe.scene
         self.dataset = self.workdir / "dataset"
@@ -317,10 +321,33 @@ def _bring_up_to_date(build: Build, stage: Stage, digests: dict[str, str], force
                  "summary": rec.get("summary", {})}  # fmt: skip
 
 
+class QaRefused(BuildError):
+    """A stage's output failed its quality gate: nothing after it was built or published.
+    ``lines``: the failures, one per line."""
+
+    def __init__(self, scene: str, stage: str, lines: list[str]):
+        self.lines = lines
+        super().__init__(f"{scene}: {stage} failed the quality gate (--accept-qa publishes it marked as such): "
+                         + " | ".join(lines))  # fmt: skip
+
+
+def _apply_gate(build: Build, stage: Stage, entry: dict) -> None:
+    failures = stage.gate(build) if stage.gate is not None else []
+    if not failures:
+        return
+    entry["qa_failures"] = failures
+    if not build.accept_qa:
+        for line in failures:
+            build.log(f"QA FAILED {line}")
+        raise QaRefused(build.recipe.scene, stage.name, failures)
+    build.log(f"QA failed, accepted (--accept-qa): {' | '.join(failures)}")
+
+
 def run_build(recipe: Recipe, workdir: str | Path, *, until: str | None = None, rerun_from: str | None = None,
               overwrite: bool = False, executor=None, scheduler: str = "local", workers: int | None = None,
-              kill: KillHook | None = None) -> BuildResult:  # fmt: skip
-    """Build (or bring up to date) the scene of ``recipe`` in ``workdir``."""
+              kill: KillHook | None = None, accept_qa: bool = False) -> BuildResult:  # fmt: skip
+    """Build (or bring up to date) the scene of ``recipe`` in ``workdir``. A stage whose gate
+    fails stops the build with :class:`QaRefused` unless ``accept_qa``."""
     from .executor import make_executor
 
     names, force_from = _stage_names(until, rerun_from, overwrite)
@@ -330,7 +357,7 @@ def run_build(recipe: Recipe, workdir: str | Path, *, until: str | None = None, 
         own = executor is None
         ex = make_executor(scheduler, workers) if own else make_executor(executor)
         try:
-            build = Build(recipe, workdir, ex, kill or KillHook())
+            build = Build(recipe, workdir, ex, kill or KillHook(), accept_qa)
             _drop_swap_leftovers(build)
             result = BuildResult(recipe.scene, build.dataset)
             digests: dict[str, str] = {}
@@ -339,6 +366,7 @@ def run_build(recipe: Recipe, workdir: str | Path, *, until: str | None = None, 
                 build._stage = name
                 rec, result.stages[name] = _bring_up_to_date(build, STAGES[name], digests, i >= force_from)
                 digests[name] = rec["outputs_digest"]
+                _apply_gate(build, STAGES[name], result.stages[name])
             build._stage = ""
             atomic_write_json(build.root / "build.json", {"scene": recipe.scene, "stages": result.stages})
             return result

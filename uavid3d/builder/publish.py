@@ -161,13 +161,25 @@ def _plan_frames(frames_info: dict, rec, geo: dict, img_root: Path, sparse_dir: 
         plan.dense_requested += f["kind"] == "dense"
         dpath, kind = _depth_source(f, iname, sparse_dir, dense_dir)
         agl = (geo.get("agl_m") or {}).get(iname)
+        quality = (geo.get("frame_quality") or {}).get(iname) or {}
         plan.records.append(FrameRecord(f["frame_id"], f["sequence"], f["index"], kind,
                                         from_pycolmap(rec.cameras[im.camera_id]), pose_from_pycolmap(im.cam_from_world()),
-                                        float("nan") if agl is None else float(agl)))  # fmt: skip
+                                        float("nan") if agl is None else float(agl), quality=quality))  # fmt: skip
         plan.tasks.append((str(img_root / iname), str(dpath), str(out), f["frame_id"], conf["depth_format"],
                            float(conf["depth_scale"])))  # fmt: skip
         plan.rows.append({"frame_id": f["frame_id"], "kind": kind, "agl_m": agl})
     return plan
+
+
+def geometry_qa_entry(qa: dict) -> dict:
+    """``scene.json``'s ``geometry_qa``: the gate's verdict, bounds and figures per sequence. A
+    published scene that failed was published with ``--accept-qa`` (``accepted``)."""
+    keep = ("frames", "lidar_offset_max_m", "lidar_abs_median_m", "gcps", "gcp_rmse_m", "flightlog_max_dxy_m",
+            "flightlog_max_dz_m")  # fmt: skip
+    return {"passed": bool(qa["passed"]), "accepted_despite_failure": not qa["passed"],
+            "failures": qa.get("failures") or {}, "thresholds": qa["thresholds"],
+            "repairs": {k: v.get("action") for k, v in (qa.get("repairs") or {}).items()},
+            "sequences": {k: {f: v.get(f) for f in keep} for k, v in qa["sequences"].items()}}  # fmt: skip
 
 
 def _dense_qa(dense_dir: Path | None) -> dict | None:
@@ -282,6 +294,8 @@ def main(conf: dict, recipe, frames_dir: Path, sfm_dir: Path, georeg_dir: Path, 
     plan = _plan_frames(frames_info, rec, geo, img_root, sparse_dir, dense_dir, out, conf)
     dense_qa = _dense_qa(dense_dir)
     meta.extra["labels"] = _labels(plan.records, dense_qa)
+    if geo.get("qa"):
+        meta.extra["geometry_qa"] = geometry_qa_entry(geo["qa"])
     done = (lambda i, r: checkpoint()) if checkpoint else None
     (out / "rgb").mkdir(parents=True, exist_ok=True)
     (out / "depth").mkdir(parents=True, exist_ok=True)

@@ -70,6 +70,7 @@ __all__ = [
     "SfmSpec",
     "GeorefSpec",
     "GcpSpec",
+    "GeoQaSpec",
     "FlightlogSpec",
     "LidarSpec",
     "SparseSpec",
@@ -180,11 +181,23 @@ class LidarSpec:
 
 
 @dataclass
+class GeoQaSpec:
+    """Bounds of the geometry gate; None: the default of uavid3d.builder.georeg_qa.QA_DEFAULTS
+    (docs/conventions.md, "Geometry QA")."""
+
+    lidar_offset_m: float | None = None  # any frame: median signed point-to-plane distance, stable classes
+    gcp_rmse_m: float | None = None  # per sequence: GCP reprojection errors on the ground (m)
+    flightlog_max_m: float | None = None  # any frame, horizontal or vertical (bias removed)
+    min_gcps: int | None = None  # fewer GCPs: no GCP bound and no GCP bundle adjustment
+
+
+@dataclass
 class GeorefSpec:
     preset: str = "gcp-icp"
     gcp: GcpSpec | None = None
     flightlog: FlightlogSpec | None = None
     lidar: LidarSpec | None = None
+    qa: GeoQaSpec = field(default_factory=GeoQaSpec)
     icp_voxels: list[float] | None = None
     sor_neighbors: int | None = None
     sor_std_ratio: float | None = None

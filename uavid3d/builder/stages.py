@@ -108,6 +108,12 @@ def _georeg_run(b: Build, out: Path) -> dict:
     return {"scale": g["sim3"]["scale"], "residuals": g.get("residuals"), "init": (g.get("init") or {}).get("method")}
 
 
+def _georeg_gate(b: Build) -> list[str]:
+    """The geometry gate (georeg_qa): one line per failing sequence."""
+    qa = json.loads((b.dir("georeg") / "georeg.json").read_text()).get("qa") or {}
+    return [f"{seq}: {'; '.join(bad)}" for seq, bad in sorted((qa.get("failures") or {}).items())]
+
+
 def _sparse_run(b: Build, out: Path) -> dict:
     from .sparse import main
 
@@ -174,7 +180,7 @@ def _stage(name: str, deps: tuple[str, ...], params, run, raw_inputs=lambda r: [
 _stage("frames", (), _frames_params, _frames_run, _frames_inputs)
 # database.db: SQLite pages written by several threads (see Stage.volatile)
 _stage("sfm", ("frames",), _sfm_conf, _sfm_run, volatile=("database.db",))
-_stage("georeg", ("frames", "sfm"), _georeg_params, _georeg_run, _georeg_inputs)
+_stage("georeg", ("frames", "sfm"), _georeg_params, _georeg_run, _georeg_inputs, gate=_georeg_gate)
 _stage("sparse", ("frames", "georeg"), lambda r: dataclasses.asdict(r.sparse), _sparse_run)
 _stage("dense", ("frames", "sfm", "georeg"), _dense_params, _dense_run, _dense_inputs)
 _stage("publish", ("frames", "sfm", "georeg", "sparse"), _publish_params, _publish_run, final_dir=_publish_dir,

@@ -10,7 +10,7 @@ def _cmd_build(args) -> int:
     from ..builder.common import BuildError
     from ..builder.executor import make_executor
     from ..builder.inputs import check_workdir, require_inputs
-    from ..builder.pipeline import run_build
+    from ..builder.pipeline import QaRefused, run_build
     from ..builder.recipe import RecipeError, load_recipes
 
     recipes = load_recipes(args.recipe, inputs=args.inputs)
@@ -21,11 +21,17 @@ def _cmd_build(args) -> int:
     for r in recipes:  # every scene's inputs before any work
         require_inputs(r)
     check_workdir(args.workdir)
+    refused = 0
     with make_executor(args.scheduler, args.workers) as ex:
         for r in recipes:
             try:
                 res = run_build(r, args.workdir, until=args.until, rerun_from=args.rerun_from,
-                                overwrite=args.overwrite, executor=ex)  # fmt: skip
+                                overwrite=args.overwrite, executor=ex, accept_qa=args.accept_qa)  # fmt: skip
+            except QaRefused as e:  # the other scenes still build; the work stays for inspection
+                for line in e.lines:
+                    print(f"uavid3d build: {r.scene}: QA failed: {line}", file=sys.stderr)
+                refused += 1
+                continue
             except BuildError as e:
                 print(f"uavid3d build: {r.scene}: failed: {e}", file=sys.stderr)
                 return 1
@@ -33,7 +39,11 @@ def _cmd_build(args) -> int:
                 print(f"{r.scene:16s} {name:10s} {st['status']:7s} {st['seconds']:8.1f} s")
             if res.manifest.exists():
                 print(f"published: {res.manifest.parent}")
-    return 0
+    if refused:
+        print(f"uavid3d build: {refused} scene(s) not published: geometry outside the bounds of georef.qa "
+              "(figures in WORKDIR/build/<scene>/georeg/georeg.json; --accept-qa publishes them marked)",
+              file=sys.stderr)  # fmt: skip
+    return 1 if refused else 0
 
 
 def _cmd_check(args) -> int:
@@ -74,6 +84,9 @@ def _register_build(subparsers, stages: list[str]) -> None:
     p.add_argument("--until", metavar="STAGE", choices=stages, help="stop after STAGE")
     p.add_argument("--rerun-from", metavar="STAGE", choices=stages, help="rebuild STAGE and the ones after it")
     p.add_argument("--overwrite", action="store_true", help="rebuild every stage")
+    p.add_argument("--accept-qa", action="store_true",
+                   help="publish a scene whose geometry fails the georef.qa bounds; scene.json marks it and the "
+                        "loader warns")  # fmt: skip
     p.add_argument("--scheduler", default="local", metavar="local|processes|dask://HOST:PORT",
                    help="where per-frame and per-scene tasks run (default: local)")  # fmt: skip
     p.add_argument("--workers", type=int, metavar="N", help="processes for --scheduler processes")

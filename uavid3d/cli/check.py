@@ -30,6 +30,16 @@ def register(sub) -> None:
     m.add_argument("--set", type=json.loads, default={}, metavar="JSON",
                    help='conf overrides merged into each preset, e.g. \'{"fusion_upsample": 1}\'')
     m.set_defaults(func=_mvs)
+    g = ss.add_parser("geometry", help="camera centres of built scenes vs the synthetic truth over presets, seeds "
+                      "and frame counts, and what the geometry gate published (a Markdown table)")  # fmt: skip
+    g.add_argument("--out", type=Path, required=True, help="work folder (one sub-folder per case; table.md, rows.json)")
+    g.add_argument("--presets", nargs="+", default=["flat-urban", "hilly-mixed"], help="synthetic presets")
+    g.add_argument("--seeds", nargs="+", type=int, default=[101, 102, 103, 104, 105], help="world seeds")
+    g.add_argument("--frames", nargs="+", type=int, default=[12, 24], help="frames per sequence")
+    g.add_argument("--size", default="384x768", help="frame size HxW (default 384x768, the demo's)")
+    g.add_argument("--full", action="store_true", help="build and publish (default: up to georeg, whose poses "
+                   "are the published ones)")  # fmt: skip
+    g.set_defaults(func=_geometry)
     p.set_defaults(func=lambda a: p.print_help() or 2)
 
 
@@ -48,4 +58,25 @@ def _mvs(args) -> int:
                     backends=tuple(args.backends), seed=args.seed, overrides=args.set)  # fmt: skip
     for name, r in res["results"].items():
         print(summary_line(name, r))
+    return 0
+
+
+def _geometry(args) -> int:
+    from ..perf.geometry import geometry_case, markdown_table
+    from ..store import atomic_write_bytes, atomic_write_json
+
+    size = tuple(int(v) for v in args.size.lower().split("x"))
+    rows = []
+    for preset in args.presets:
+        for frames in args.frames:
+            for seed in args.seeds:
+                case = args.out / f"{preset}-s{seed}-f{frames}"
+                rows.append(geometry_case(case, preset, seed, frames, size, full=args.full))
+                r = rows[-1]
+                print(f"{preset} seed {seed} frames {frames}: published {r['published']}, median "
+                      f"{r['median_m']} m, max {r['max_m']} m", flush=True)  # fmt: skip
+                atomic_write_json(args.out / "rows.json", rows)
+    table = markdown_table(rows)
+    atomic_write_bytes(args.out / "table.md", table.encode())
+    print(table)
     return 0

@@ -37,6 +37,7 @@ Two on-disk layouts are read, with the same result bit for bit: the canonical fi
 from __future__ import annotations
 
 import os
+import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
@@ -155,6 +156,8 @@ class UAVid3D:
             if problems:
                 raise StoreError(f"{self.root}: checksum verification failed: " + "; ".join(problems[:10]))
         self._scenes = {s: self._open_scene(s) for s in self.index.get("scenes", [])}
+        for s, src in self._scenes.items():
+            _warn_accepted_qa(s, src.meta)
         self._items = self._select()
 
     # -- construction ------------------------------------------------------------------------
@@ -284,3 +287,16 @@ class UAVid3D:
         layouts = sorted({s.layout for s in self._scenes.values()})
         return (f"UAVid3D(root={str(self.root)!r}, split={self.split!r}, kind={self.kind!r}, "
                 f"samples={len(self)}, layout={'+'.join(layouts) or '-'})")  # fmt: skip
+
+
+class GeometryQaWarning(UserWarning):
+    """A scene was published with ``uavid3d build --accept-qa``: its cameras failed the
+    geometry gate (scene.json ``geometry_qa``)."""
+
+
+def _warn_accepted_qa(scene_id: str, meta: SceneMeta) -> None:
+    qa = meta.extra.get("geometry_qa") or {}
+    if qa and not qa.get("passed", True):
+        lines = "; ".join(f"{k}: {', '.join(v)}" for k, v in sorted((qa.get("failures") or {}).items()))
+        warnings.warn(f"scene {scene_id} was published with --accept-qa although its geometry failed the gate "
+                      f"({lines}); its poses may be wrong", GeometryQaWarning, stacklevel=3)  # fmt: skip

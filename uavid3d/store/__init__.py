@@ -37,7 +37,7 @@ from ..camera import Camera, pose_from_qt, qt_from_pose
 from ..errors import InputError
 from . import semantic as _sem
 
-__all__ = ["FORMAT_VERSION", "FRAME_COLUMNS", "StoreError", "SceneMeta", "FrameRecord",
+__all__ = ["FORMAT_VERSION", "FRAME_COLUMNS", "QUALITY_COLUMNS", "StoreError", "SceneMeta", "FrameRecord",
            "SceneWriter", "Scene", "read_scene", "write_dataset_index", "read_dataset", "verify",
            "atomic_write", "atomic_write_bytes", "atomic_write_json", "sha256_file",
            "encode_depth_png", "decode_depth_png", "semantic"]  # fmt: skip
@@ -51,6 +51,11 @@ FRAME_COLUMNS = (
     "agl_m",
 )  # fmt: skip
 FRAME_KINDS = ("dense", "sparse")
+# Optional per-frame geometry quality (written by built scenes; NaN: not measured), after
+# FRAME_COLUMNS: the frame's LiDAR offset (median signed point-to-plane distance of its SfM
+# points, m), the median reprojection error of the surveyed GCPs it sees (px), and its camera
+# centre minus the flight log, horizontally and vertically with the sequence's bias removed (m).
+QUALITY_COLUMNS = ("georeg_residual_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m")
 
 
 class StoreError(InputError):
@@ -209,16 +214,19 @@ class FrameRecord:
     cam_from_world: np.ndarray
     agl_m: float = float("nan")
     semantic: bool = False
+    quality: dict = field(default_factory=dict)  # QUALITY_COLUMNS -> float (missing: NaN)
 
     @staticmethod
     def make_id(sequence: str, index: int) -> str:
         return f"{sequence}_{int(index):06d}"
 
-    def row(self, semantic_column: bool = False) -> list[str]:
+    def row(self, semantic_column: bool = False, quality_columns: bool = False) -> list[str]:
         if self.kind not in FRAME_KINDS:
             raise ValueError(f"frame kind must be one of {FRAME_KINDS}, got {self.kind!r}")
         q, t = qt_from_pose(self.cam_from_world)
         vals = [*self.camera.params(), *q, *t, self.agl_m]
+        if quality_columns:
+            vals += [float("nan") if self.quality.get(k) is None else self.quality[k] for k in QUALITY_COLUMNS]
         return [self.frame_id, self.sequence, str(int(self.index)), self.kind] + [
             repr(float(v)) for v in vals
         ] + (["1" if self.semantic else "0"] if semantic_column else [])
@@ -228,8 +236,9 @@ class FrameRecord:
         f = {k: float(row[k]) for k in FRAME_COLUMNS[4:]}
         cam = Camera.from_params(f["fx"], f["fy"], f["cx"], f["cy"], width, height)
         T = pose_from_qt([f["qw"], f["qx"], f["qy"], f["qz"]], [f["tx"], f["ty"], f["tz"]])
+        quality = {k: float(row[k]) for k in QUALITY_COLUMNS if row.get(k) not in (None, "")}
         return cls(row["frame_id"], row["sequence"], int(row["index"]), row["kind"], cam, T,
-                   f["agl_m"], row.get(_sem.COLUMN) == "1")  # fmt: skip
+                   f["agl_m"], row.get(_sem.COLUMN) == "1", quality)  # fmt: skip
 
 
 # -- writing -----------------------------------------------------------------------------------
@@ -307,9 +316,10 @@ class SceneWriter:
             self.meta.semantic = _sem.info(n_sem)
         buf = io.StringIO()
         w = csv.writer(buf, lineterminator="\n")
-        w.writerow(FRAME_COLUMNS + ((_sem.COLUMN,) if n_sem else ()))
+        has_q = any(r.quality for r in self.records)
+        w.writerow(FRAME_COLUMNS + (QUALITY_COLUMNS if has_q else ()) + ((_sem.COLUMN,) if n_sem else ()))
         for r in self.records:
-            w.writerow(r.row(semantic_column=bool(n_sem)))
+            w.writerow(r.row(semantic_column=bool(n_sem), quality_columns=has_q))
         atomic_write_bytes(self.dir / "frames.csv", buf.getvalue().encode())
         atomic_write_json(self.dir / "scene.json", self.meta.to_json())
         return write_manifest(self.dir)

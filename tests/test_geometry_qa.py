@@ -1,0 +1,208 @@
+"""The geometry gate of the georeg stage (issue: every published camera right or the scene
+refused): a deliberately broken merge, the gate's refusal and --accept-qa, and the per-frame
+quality columns of frames.csv. Truth: the synthetic world's gt/."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import warnings
+
+import numpy as np
+import pytest
+from test_build_support import TINY_RECIPE, run_cli
+
+
+def _break_merge(sfm_src, sfm_dst, sequence: str, frames_info) -> None:
+    """Copy the sfm stage output and move one sequence of its model by a wrong similarity (4
+    deg, scale x1.08, a quarter of the model's extent): what a merge on wrong ties gives."""
+    import pycolmap
+
+    from uavid3d.builder.georeg_qa import apply_to_images
+    from uavid3d.builder.icp import sim3_matrix
+
+    shutil.copytree(sfm_src, sfm_dst)
+    rec = pycolmap.Reconstruction(str(sfm_dst / "model"))
+    seq_of = {f["image"].split("/", 1)[1]: f["sequence"] for f in frames_info["frames"]}
+    mine = {i for i in rec.reg_image_ids() if seq_of[rec.images[i].name] == sequence}
+    own = [p for p in rec.point3D_ids() if all(int(e.image_id) in mine for e in rec.points3D[p].track.elements)]
+    xyz = np.array([p.xyz for p in rec.points3D.values()])
+    c = np.array([rec.images[i].projection_center() for i in mine]).mean(0)
+    a = np.radians(4.0)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    s = 1.08
+    t = c - s * R @ c + 0.25 * (xyz.max(0) - xyz.min(0)) * np.array([1.0, 0.5, 0.0])
+    apply_to_images(rec, mine, own, sim3_matrix(s, R, t))
+    rec.write_binary(str(sfm_dst / "model"))
+
+
+def _georeg(recipe, root, sfm_dir):
+    from uavid3d.builder.georeg import main
+    from uavid3d.builder.stages import _georeg_conf
+
+    main(_georeg_conf(recipe), recipe, root / "frames", sfm_dir, root / "georeg")
+    return json.loads((root / "georeg" / "georeg.json").read_text())
+
+
+def _two_halves(world, out):
+    """tiny's seq3 (one forward pass) delivered as two sequences, seq3a (frames 0-5) and seq3b
+    (6-11): raw inputs as a user would have them (images, flight logs, GCP rows per sequence)."""
+    out.mkdir()
+    for name in ("lidar", "gdem", "gt"):
+        (out / name).symlink_to(world / name)
+    imgs = sorted((world / "sequences" / "seq3" / "Images").glob("*.png"))
+    for seq, part in (("seq3a", imgs[:6]), ("seq3b", imgs[6:])):
+        d = out / "sequences" / seq / "Images"
+        d.mkdir(parents=True)
+        for p in part:
+            (d / p.name).symlink_to(p)
+        (out / "flightlog").mkdir(exist_ok=True)
+        shutil.copy(world / "flightlog" / "seq3.csv", out / "flightlog" / f"{seq}.csv")  # rows name their image
+    rows = (world / "gcp_list.txt").read_text().splitlines()
+    fix = [r.replace("seq3/", "seq3a/" if int(r.split()[5].split("/")[-1][:6]) < 6 else "seq3b/")
+           if " seq3/" in r else r for r in rows[1:]]  # fmt: skip
+    (out / "gcp_list.txt").write_text("\n".join([rows[0], *fix]) + "\n")
+    return out
+
+
+def _errors_vs_truth(root, gt_scene) -> dict[str, float]:
+    """Camera-centre error (m) of each registered frame of a georeg output, by sequence (max)."""
+    import pycolmap
+
+    from uavid3d.builder.frames import read_frames_json
+    from uavid3d.camera import camera_center
+    from uavid3d.store import read_scene
+
+    rec = pycolmap.Reconstruction(str(root / "georeg" / "model"))
+    shift = np.array(json.loads((root / "georeg" / "georeg.json").read_text())["global_shift"])
+    gt = read_scene(gt_scene)
+    by = {f.frame_id: f for f in gt.frames}
+    src = {f["image"].split("/", 1)[1]: f for f in read_frames_json(root / "frames")["frames"]}
+    out: dict[str, float] = {}
+    for i in rec.reg_image_ids():
+        f = src[rec.images[i].name]
+        gid = "seq3_" + f["source"].rsplit("/", 1)[-1][:6]
+        e = np.linalg.norm(rec.images[i].projection_center() + shift - gt.meta.global_shift
+                           - camera_center(by[gid].cam_from_world))  # fmt: skip
+        out[f["sequence"]] = max(out.get(f["sequence"], 0.0), float(e))
+    return out
+
+
+def test_broken_merge_is_repaired_or_refused(small_world, tmp_path):
+    """A forward pass delivered as two sequences, merged by SfM, then the second one moved by a
+    wrong similarity inside the SfM model (4 deg, x1.08, metres aside): the per-sequence check
+    finds it by its GCP residuals, splits it off and re-aligns it on its own GCPs, and the
+    repaired cameras are back near the truth; or else the gate refuses the scene."""
+    import yaml
+
+    from uavid3d.builder.frames import read_frames_json
+    from uavid3d.builder.pipeline import run_build
+    from uavid3d.builder.recipe import parse_recipe
+
+    raw = _two_halves(small_world, tmp_path / "raw")
+    data = yaml.safe_load(TINY_RECIPE.read_text())
+    b = next(s for s in data.pop("scenes") if s["scene"] == "tiny-b")
+    data.update(scene="tiny-b", frames={**data["frames"], "size": [192, 384]},
+                sequences=[{"name": s, "images": f"sequences/{s}/Images"} for s in ("seq3a", "seq3b")])  # fmt: skip
+    assert b["sequences"][0]["name"] == "seq3"
+    recipe = parse_recipe(data, path=tmp_path / "r.yaml", inputs=raw)
+    run_build(recipe, tmp_path / "w", until="georeg")
+    ref = tmp_path / "w" / "build" / "tiny-b"
+    good = _errors_vs_truth(ref, small_world / "gt" / "tiny-b")
+    assert sorted(good) == ["seq3a", "seq3b"] and max(good.values()) < 1.0, good
+    root = tmp_path / "b"
+    root.mkdir()
+    (root / "frames").symlink_to(ref / "frames")
+    _break_merge(ref / "sfm", tmp_path / "sfm", "seq3b", read_frames_json(ref / "frames"))
+    qa = _georeg(recipe, root, tmp_path / "sfm")["qa"]
+    assert "seq3b" in qa["repairs"], qa["repairs"]
+    rep = qa["repairs"]["seq3b"]
+    assert rep["before"]["gcp_rmse_m"] > 3 * qa["thresholds"]["gcp_rmse_m"], rep["before"]
+    errs = _errors_vs_truth(root, small_world / "gt" / "tiny-b")
+    if qa["passed"]:
+        assert rep["action"] == "split and re-aligned" and rep["anchors"] == "GCPs", rep
+        assert max(errs.values()) < 1.0, errs
+    else:
+        assert "seq3b" in qa["failures"], qa
+
+
+def _strict(recipe):
+    r = dataclasses.replace(recipe, georef=dataclasses.replace(recipe.georef))
+    r.georef.qa = dataclasses.replace(r.georef.qa, lidar_offset_m=1e-4)
+    return r
+
+
+def test_gate_refuses_keeps_the_work_and_accept_qa_publishes_marked(tiny_reference, tiny_recipe, tmp_path):
+    """Bounds no geometry meets: the build stops after georeg (nothing published, the georeg
+    output kept); --accept-qa publishes with scene.json saying so, and the loader warns."""
+    from uavid3d.builder.pipeline import QaRefused, run_build
+    from uavid3d.data import UAVid3D
+    from uavid3d.data.dataset import GeometryQaWarning
+    from uavid3d.store import read_scene
+
+    wd, _ = tiny_reference
+    work = tmp_path / "w"
+    shutil.copytree(wd, work)
+    shutil.rmtree(work / "dataset")
+    recipe = _strict(tiny_recipe)
+    with pytest.raises(QaRefused) as e:
+        run_build(recipe, work)
+    geo = json.loads((work / "build" / "tiny-a" / "georeg" / "georeg.json").read_text())  # kept
+    seqs = sorted(geo["qa"]["sequences"])  # every registered sequence fails these bounds
+    assert seqs and [ln.split(":")[0] for ln in e.value.lines] == seqs
+    assert all("SfM->LiDAR offset" in ln for ln in e.value.lines)
+    assert not (work / "dataset" / "tiny-a").exists()
+    res = run_build(recipe, work, accept_qa=True)
+    assert res.stages["georeg"]["status"] == "cached"  # the kept work, not redone
+    meta = read_scene(res.manifest.parent).meta
+    qa = meta.extra["geometry_qa"]
+    assert qa["passed"] is False and qa["accepted_despite_failure"] is True
+    assert sorted(qa["failures"]) == seqs
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        UAVid3D(work / "dataset", split="all")
+    assert any(issubclass(x.category, GeometryQaWarning) and "tiny-a" in str(x.message) for x in w)
+
+
+def test_cli_exits_1_with_one_line_per_failing_sequence(tiny_reference, tiny_world, tmp_path):
+    import yaml
+
+    wd, _ = tiny_reference
+    work = tmp_path / "w"
+    shutil.copytree(wd, work)
+    data = yaml.safe_load(TINY_RECIPE.read_text())
+    data["georef"]["qa"] = {"lidar_offset_m": 1e-4}
+    data["scenes"] = [s for s in data["scenes"] if s["scene"] == "tiny-a"]
+    rp = tmp_path / "strict.yaml"
+    rp.write_text(yaml.safe_dump(data))
+    p = run_cli("build", rp, "--inputs", tiny_world, "--workdir", work, "--until", "sparse")
+    assert p.returncode == 1, p.stderr
+    qa_lines = [ln for ln in p.stderr.splitlines() if "QA failed" in ln]
+    seqs = sorted(json.loads((work / "build" / "tiny-a" / "georeg" / "georeg.json").read_text())["qa"]["sequences"])
+    assert seqs and [ln.split("QA failed: ")[1].split(":")[0] for ln in qa_lines] == seqs
+    assert "Traceback" not in p.stderr
+
+
+def test_frames_csv_carries_each_frames_quality(tiny_reference, tiny_world):
+    """Published frames.csv: the geometry quality columns, equal to the georeg figures, and the
+    GCP reprojection small where the poses are right."""
+    from uavid3d.store import QUALITY_COLUMNS, read_scene
+
+    wd, _ = tiny_reference
+    scene = read_scene(wd / "dataset" / "tiny-a")
+    header = (wd / "dataset" / "tiny-a" / "frames.csv").read_text().splitlines()[0].split(",")
+    assert all(c in header for c in QUALITY_COLUMNS)
+    geo = json.loads((wd / "build" / "tiny-a" / "georeg" / "georeg.json").read_text())
+    fq = geo["frame_quality"]
+    for f in scene.frames:
+        q = fq[f"{f.sequence}/{f.frame_id}.png"]
+        for k in QUALITY_COLUMNS:
+            if q[k] is None:
+                assert np.isnan(f.quality[k])
+            else:
+                assert f.quality[k] == pytest.approx(q[k], rel=1e-12)
+    px = [f.quality["gcp_reproj_px"] for f in scene.frames if np.isfinite(f.quality["gcp_reproj_px"])]
+    assert px and np.median(px) < 2.0
+    dxy = [f.quality["flightlog_dxy_m"] for f in scene.frames]
+    assert np.all(np.isfinite(dxy)) and max(dxy) < 10.0

@@ -1,0 +1,247 @@
+"""Geometry checks of the georeg stage: residuals per sequence and per frame against the LiDAR,
+the GCPs and the flight log, the repair of a sequence that is out of bounds, and the gate.
+
+Residuals (world frame, after the alignment):
+
+* ``lidar_offset_m`` (per frame; ``georeg_residual_m`` in ``frames.csv``): the median *signed*
+  point-to-plane distance of the SfM points the frame sees to the LiDAR of the stable classes
+  (nearest point, its PCA normal, + above). A per-frame bias: the SfM points' own noise
+  (0.3 m absolute median on a 12-frame forward pass whose cameras are 0.09 m from the truth)
+  averages out, a bent or wrongly merged part of the model does not. The absolute median is
+  reported (``lidar_abs_median_m``) but not gated. Point-to-point distances would mostly
+  measure the LiDAR's spacing (0.33 m median at 4 pts/m2 on a good fit).
+* ``gcp_rmse_m``: the reprojection errors of the surveyed GCPs in the sequence's frames, put
+  on the ground (pixels x depth / focal length), RMS over the observations; per frame the
+  median in pixels (``gcp_reproj_px``). Triangulating each GCP from one forward pass instead
+  was 0.2-0.3 m off along the track on cameras within 0.1 m of the truth.
+* ``flightlog_dxy_m`` / ``flightlog_dz_m``: camera centre minus logged position, horizontally,
+  and vertically after removing the sequence's median (GPS altitude carries a constant bias
+  that the LiDAR measures better); the sequence figure is the largest frame's.
+
+A sequence out of bounds is **split off**: its observations of points that other sequences
+also see are removed (those ties are what merged it wrongly), and it is aligned on its own:
+a similarity from its own GCPs (or flight-log positions), then rigid robust refinement to the
+LiDAR. The gate (:func:`gate`) compares the final figures with the thresholds of
+``georef.qa`` (defaults :data:`QA_DEFAULTS`, stated in docs/conventions.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .icp import apply_sim3, robust_refine, sim3_from_matrix, sim3_to_matrix
+
+__all__ = ["QA_DEFAULTS", "QaInputs", "residuals", "gate", "split_and_realign", "frame_quality"]
+
+# Bounds of a publishable geometry (recipe: georef.qa). The flight-log bound is loose on
+# purpose: GPS is metres off frame to frame (white noise plus a wandering bias), while a
+# wrongly merged sequence is off by tens of metres.
+QA_DEFAULTS = {"lidar_offset_m": 0.3, "gcp_rmse_m": 0.2, "flightlog_max_m": 5.0, "min_gcps": 3}
+
+
+@dataclass
+class QaInputs:
+    """What the checks compare with: stable LiDAR (points, normals, KD-tree), the GCP
+    observations ``{name: [(uv, image_id, surveyed xyz)]}``, the flight-log position of each
+    image name, the SfM point ids that qualify, and the sequence of each image name."""
+
+    lidar: np.ndarray
+    normals: np.ndarray
+    tree: object
+    gcps: dict = field(default_factory=dict)
+    flightlog: dict = field(default_factory=dict)
+    point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    sequence_of: dict = field(default_factory=dict)
+
+
+def _point_to_plane(q: QaInputs, xyz: np.ndarray) -> np.ndarray:
+    """Signed point-to-plane distances to the stable LiDAR (normals turned up: + is above)."""
+    if len(xyz) == 0:
+        return np.zeros(0)
+    _, nn = q.tree.query(xyz, k=1, workers=1)
+    n = q.normals[nn] * np.where(q.normals[nn][:, 2] < 0, -1.0, 1.0)[:, None]
+    return np.einsum("ij,ij->i", xyz - q.lidar[nn], n)
+
+
+def _triangulate(views) -> np.ndarray | None:
+    """A GCP from its (uv, image) observations: pycolmap's robust triangulation."""
+    import pycolmap
+
+    if len(views) < 2:
+        return None
+    opt = pycolmap.EstimateTriangulationOptions()
+    opt.ransac.max_error = np.radians(0.5)
+    opt.ransac.random_seed = 0
+    res = pycolmap.estimate_triangulation(np.array([uv for uv, _ in views]), [im.cam_from_world() for _, im in views],
+                                          [im.camera for _, im in views], opt)  # fmt: skip
+    return None if res is None else np.asarray(res["xyz"]).ravel()
+
+
+def _gcp_ground_errors(rec, q: QaInputs) -> dict[str, list[tuple[str, float, float]]]:
+    """Per image name: (GCP, reprojection error px, the same on the ground in metres: px times
+    depth over focal length) of each surveyed GCP it observes."""
+    out: dict[str, list] = {}
+    for name, views in sorted(q.gcps.items()):
+        for uv, iid, X in views:
+            im = rec.images[iid]
+            xy = im.project_point(X)
+            if xy is None:
+                continue
+            px = float(np.linalg.norm(xy - uv))
+            z = float((im.cam_from_world() * X)[2])
+            out.setdefault(im.name, []).append((name, px, px * z / float(rec.cameras[im.camera_id].mean_focal_length())))
+    return out
+
+
+def residuals(rec, q: QaInputs) -> tuple[dict, dict]:
+    """(per sequence, per frame) residuals of the world-frame model ``rec``."""
+    images = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    pids = [int(p) for p in q.point_ids if rec.exists_point3D(int(p))]
+    d = _point_to_plane(q, np.array([rec.points3D[p].xyz for p in pids]).reshape(-1, 3))
+    seen: dict[int, list[int]] = {}
+    for k, p in enumerate(pids):
+        for el in rec.points3D[p].track.elements:
+            seen.setdefault(int(el.image_id), []).append(k)
+    gcp = _gcp_ground_errors(rec, q)
+    frames: dict[str, dict] = {}
+    for name, im in sorted(images.items()):
+        idx = sorted(set(seen.get(im.image_id, [])))
+        px = [e[1] for e in gcp.get(name, [])]
+        frames[name] = {"lidar_offset_m": float(np.median(d[idx])) if len(idx) >= MIN_POINTS else None,
+                        "points": len(idx), "gcp_reproj_px": float(np.median(px)) if px else None}  # fmt: skip
+    per_seq: dict[str, dict] = {}
+    for seq in sorted(set(q.sequence_of[n] for n in images)):
+        names = [n for n in images if q.sequence_of[n] == seq]
+        per_seq[seq] = _sequence_figures(q, names, frames, d, seen, images, gcp)
+    return per_seq, frames
+
+
+MIN_POINTS = 30  # SfM points a frame needs for its LiDAR offset
+
+
+def _sequence_figures(q, names, frames, d, seen, images, gcp) -> dict:
+    idx = sorted({k for n in names for k in seen.get(images[n].image_id, [])})
+    off = [abs(frames[n]["lidar_offset_m"]) for n in names if frames[n]["lidar_offset_m"] is not None]
+    g = [e for n in names for e in gcp.get(n, [])]
+    out = {"frames": len(names), "points": len(idx),
+           "lidar_abs_median_m": float(np.median(np.abs(d[idx]))) if idx else None,
+           "lidar_offset_max_m": float(np.max(off)) if off else None,
+           "lidar_offset_median_m": float(np.median(off)) if off else None,
+           "gcps": len({e[0] for e in g}), "gcp_observations": len(g),
+           "gcp_rmse_m": float(np.sqrt(np.mean([e[2] ** 2 for e in g]))) if g else None,
+           "gcp_rmse_px": float(np.sqrt(np.mean([e[1] ** 2 for e in g]))) if g else None}  # fmt: skip
+    fl = [n for n in names if n in q.flightlog]
+    if fl:
+        r = np.array([images[n].projection_center() - q.flightlog[n] for n in fl])
+        dz = r[:, 2] - np.median(r[:, 2])
+        for n, dxy, z in zip(fl, np.linalg.norm(r[:, :2], axis=1), dz, strict=True):
+            frames[n]["flightlog_dxy_m"], frames[n]["flightlog_dz_m"] = float(dxy), float(z)
+        out["flightlog_max_dxy_m"] = float(np.max(np.linalg.norm(r[:, :2], axis=1)))
+        out["flightlog_max_dz_m"] = float(np.max(np.abs(dz)))
+        out["flightlog_vertical_bias_m"] = float(np.median(r[:, 2]))
+    return out
+
+
+def gate(per_seq: dict, thresholds: dict) -> dict[str, list[str]]:
+    """The failed bounds of each sequence (empty: publishable)."""
+    t = {**QA_DEFAULTS, **{k: v for k, v in (thresholds or {}).items() if v is not None}}
+    out = {}
+    for seq, s in per_seq.items():
+        bad = []
+        if s.get("lidar_offset_max_m") is None or s["lidar_offset_max_m"] > t["lidar_offset_m"]:
+            bad.append(f"SfM->LiDAR offset up to {_fmt(s.get('lidar_offset_max_m'))} m > {t['lidar_offset_m']} m")
+        if s.get("gcp_rmse_m") is not None and s["gcps"] >= t["min_gcps"] and s["gcp_rmse_m"] > t["gcp_rmse_m"]:
+            bad.append(f"GCP RMSE {s['gcp_rmse_m']:.3f} m > {t['gcp_rmse_m']} m ({s['gcps']} GCPs)")
+        for k in ("flightlog_max_dxy_m", "flightlog_max_dz_m"):
+            if s.get(k) is not None and s[k] > t["flightlog_max_m"]:
+                what = "horizontal" if "dxy" in k else "vertical (bias removed)"
+                bad.append(f"flight-log {what} residual up to {s[k]:.2f} m > {t['flightlog_max_m']} m")
+        out[seq] = bad
+    return out
+
+
+def _fmt(v) -> str:
+    return "n/a" if v is None else f"{v:.3f}"
+
+
+def frame_quality(frames: dict) -> dict[str, dict]:
+    """The ``frames.csv`` quality columns of each image name (None: not measured)."""
+    keys = ("georeg_residual_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m")
+    src = ("lidar_offset_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m")
+    return {n: {k: f.get(s) for k, s in zip(keys, src, strict=True)} for n, f in frames.items()}
+
+
+# -- repair ----------------------------------------------------------------------------------
+def split_and_realign(rec, seq: str, q: QaInputs, conf: dict) -> dict:
+    """Split sequence ``seq`` off the model (drop its observations of points other sequences
+    see) and align it on its own; edits ``rec`` in place. Returns what was done."""
+    import pycolmap
+
+    mine = {i for i in rec.reg_image_ids() if q.sequence_of[rec.images[i].name] == seq}
+    dropped = 0
+    for pid in list(rec.point3D_ids()):
+        els = [(int(e.image_id), int(e.point2D_idx)) for e in rec.points3D[pid].track.elements]
+        ours = [e for e in els if e[0] in mine]
+        if ours and len(ours) < len(els):
+            for iid, p2 in ours:
+                rec.delete_observation(iid, p2)  # a track left with < 2 views goes with it
+                dropped += 1
+    own_pts = [p for p in rec.point3D_ids() if all(int(e.image_id) in mine for e in rec.points3D[p].track.elements)]
+    src, tgt, anchors = _anchors(rec, seq, q, mine)
+    if len(src) < 3:
+        return {"action": "split", "aligned": False, "dropped_observations": dropped,
+                "why": f"only {len(src)} GCPs / flight-log positions of its own"}  # fmt: skip
+    ro = pycolmap.RANSACOptions()
+    ro.max_error = float(conf["gcp_ransac_m"] if anchors == "GCPs" else conf["flightlog_ransac_m"])
+    ro.random_seed = 0
+    sim = pycolmap.estimate_sim3d_robust(src, tgt, ro)
+    if sim is None or "tgt_from_src" not in sim:
+        return {"action": "split", "aligned": False, "dropped_observations": dropped, "why": "no similarity"}
+    C = sim3_to_matrix(sim["tgt_from_src"])
+    xyz = np.array([rec.points3D[p].xyz for p in own_pts]).reshape(-1, 3)
+    if len(xyz) >= 50:
+        C, ref = robust_refine(xyz, q.lidar, q.normals, C, gcp_src=src, gcp_tgt=tgt, tree=q.tree,
+                               dists=conf["refine_dists_m"], sigma_lidar=conf["refine_sigma_lidar_m"],
+                               sigma_gcp=conf["refine_sigma_gcp_m" if anchors == "GCPs" else "refine_sigma_flightlog_m"],
+                               voxel=conf["refine_voxel_m"], scale=False, anchors=anchors)  # fmt: skip
+    before = np.array([rec.images[i].projection_center() for i in sorted(mine)])
+    apply_to_images(rec, mine, own_pts, C)
+    moved = np.linalg.norm(np.array([rec.images[i].projection_center() for i in sorted(mine)]) - before, axis=1)
+    return {"action": "split and re-aligned", "aligned": True, "anchors": anchors, "anchor_points": int(len(src)),
+            "dropped_observations": dropped, "correction_scale": sim3_from_matrix(C)[0],
+            "cameras_moved_median_m": float(np.median(moved))}  # fmt: skip
+
+
+def _anchors(rec, seq, q, mine) -> tuple[np.ndarray, np.ndarray, str]:
+    """(model points, world points, kind): the sequence's own triangulated GCPs, else its
+    camera centres and flight-log positions."""
+    src, tgt = [], []
+    for _, views in sorted(q.gcps.items()):
+        X = _triangulate([(uv, rec.images[iid]) for uv, iid, _ in views if iid in mine])
+        if X is not None:
+            src.append(X)
+            tgt.append(views[0][2])
+    if len(src) >= 3:
+        return np.array(src), np.array(tgt), "GCPs"
+    names = [rec.images[i].name for i in sorted(mine) if rec.images[i].name in q.flightlog]
+    src = [rec.images[rec.find_image_with_name(n).image_id].projection_center() for n in names]
+    return np.array(src).reshape(-1, 3), np.array([q.flightlog[n] for n in names]).reshape(-1, 3), "flight-log positions"
+
+
+def apply_to_images(rec, image_ids, point_ids, C: np.ndarray) -> None:
+    """Apply the world similarity ``C`` to some images and points of ``rec`` (a part of the
+    model moved on its own): X' = C X, so cam_from_world' = s * cam_from_world o C^-1."""
+    import pycolmap
+
+    s, Rc, tc = sim3_from_matrix(C)
+    for iid in image_ids:
+        im = rec.images[iid]
+        T = im.cam_from_world()
+        R = T.rotation.matrix()
+        Rn = R @ Rc.T
+        tn = s * np.asarray(T.translation) - Rn @ tc
+        rec.frames[im.frame_id].set_cam_from_world(im.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(Rn), tn))
+    for p in point_ids:
+        rec.points3D[p].xyz = apply_sim3(C, np.asarray(rec.points3D[p].xyz)[None])[0]
