@@ -4,8 +4,9 @@
 # (never the submitter's). Metrics, depth range, resize, clamp and disparity policy are those of
 # docs/protocol.md. Changing anything here (a method, a parameter, a split) changes `version`
 # (1.1: `tandepth` and `camera-height` are the paper's configurations, full-resolution CSF
-# without detrending; protocol 1.0's meanings are `tandepth-detrend` / `camera-height-detrend`).
-version: '1.1'
+# without detrending; protocol 1.0's meanings are `tandepth-detrend` / `camera-height-detrend`.
+# 1.2: the 64x128 variants' CSF has a bounded cost: cloth_budget, iterations, time_step).
+version: '1.2'
 document: docs/protocol.md
 calibration_split: val
 score_split: test
@@ -20,7 +21,7 @@ methods:
     csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
       iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
       range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
-      threads: 1, detrend: none, detrend_bin_m: 10.0}
+      threads: 1, detrend: none, detrend_bin_m: 10.0, cloth_budget: null}
     use_csf: true
     use_normals: true
     semantic: false
@@ -32,8 +33,8 @@ methods:
       cloth_resolution: 1.5
       class_threshold: 0.5
       rigidness: 1
-      time_step: 0.65
-      iterations: 500
+      time_step: 1.0
+      iterations: 30
       slope_smooth: true
       central_rows: 35
       size: [64, 128]
@@ -45,6 +46,7 @@ methods:
       threads: 1
       detrend: none
       detrend_bin_m: 10.0
+      cloth_budget: 6144
     use_csf: true
     use_normals: true
     semantic: false
@@ -56,8 +58,8 @@ methods:
       cloth_resolution: 1.5
       class_threshold: 0.5
       rigidness: 1
-      time_step: 0.65
-      iterations: 500
+      time_step: 1.0
+      iterations: 30
       slope_smooth: true
       central_rows: 35
       size: [64, 128]
@@ -69,6 +71,7 @@ methods:
       threads: 1
       detrend: quadratic
       detrend_bin_m: 10.0
+      cloth_budget: 6144
     use_csf: true
     use_normals: true
     semantic: false
@@ -79,7 +82,7 @@ methods:
     csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
       iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
       range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
-      threads: 1, detrend: none, detrend_bin_m: 10.0}
+      threads: 1, detrend: none, detrend_bin_m: 10.0, cloth_budget: null}
     use_csf: true
     semantic: false
     min_anchors: 10
@@ -91,8 +94,8 @@ methods:
       cloth_resolution: 1.5
       class_threshold: 0.5
       rigidness: 1
-      time_step: 0.65
-      iterations: 500
+      time_step: 1.0
+      iterations: 30
       slope_smooth: true
       central_rows: 35
       size: [64, 128]
@@ -104,6 +107,7 @@ methods:
       threads: 1
       detrend: none
       detrend_bin_m: 10.0
+      cloth_budget: 6144
     use_csf: true
     semantic: false
     min_anchors: 10
@@ -115,8 +119,8 @@ methods:
       cloth_resolution: 1.5
       class_threshold: 0.5
       rigidness: 1
-      time_step: 0.65
-      iterations: 500
+      time_step: 1.0
+      iterations: 30
       slope_smooth: true
       central_rows: 35
       size: [64, 128]
@@ -128,6 +132,7 @@ methods:
       threads: 1
       detrend: quadratic
       detrend_bin_m: 10.0
+      cloth_budget: 6144
     use_csf: true
     semantic: false
     min_anchors: 10
@@ -139,8 +144,8 @@ methods:
       cloth_resolution: 1.5
       class_threshold: 0.5
       rigidness: 1
-      time_step: 0.65
-      iterations: 500
+      time_step: 1.0
+      iterations: 30
       slope_smooth: true
       central_rows: 35
       size: [64, 128]
@@ -152,6 +157,7 @@ methods:
       threads: 1
       detrend: quadratic
       detrend_bin_m: 10.0
+      cloth_budget: 6144
     use_csf: true
     semantic: false
     min_anchors: 10
@@ -168,7 +174,7 @@ methods:
       csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
         iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
         range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
-        threads: 1, detrend: none, detrend_bin_m: 10.0}
+        threads: 1, detrend: none, detrend_bin_m: 10.0, cloth_budget: null}
       use_csf: true
       semantic: false
       min_anchors: 10
@@ -195,7 +201,7 @@ methods:
     csf: {cloth_resolution: 1.5, class_threshold: 0.5, rigidness: 1, time_step: 0.65,
       iterations: 500, slope_smooth: true, central_rows: 35, size: null, max_range_factor: 8.0,
       range_margin: 2.0, trim_quantile: 0.002, trim_pad: 0.05, max_cloth_nodes: 2000000,
-      threads: 1, detrend: none, detrend_bin_m: 10.0}
+      threads: 1, detrend: none, detrend_bin_m: 10.0, cloth_budget: null}
     use_csf: true
     min_anchors: 10
     fallback: camera-height

@@ -132,6 +132,78 @@ def test_csf_deterministic_and_guarded(urban):
                         params=CSFParams(max_cloth_nodes=100))  # fmt: skip
 
 
+def nodes(g):
+    return g.cloth_shape[0] * g.cloth_shape[1]
+
+
+@pytest.fixture(scope="module")
+def shallow():
+    """A flat-shallow-like view (62 m AGL, 30 deg below the horizon, range 50-250 m) over
+    buildings: a footprint whose 1.5 m cloth has ~60k nodes."""
+    cam = Camera.from_fov(72, 512, 256)  # CSF runs at 64x128: the cloth does not depend on it
+    T = pose(30.0, heading=20.0, h=62.0)
+    depth, ground = render(cam, T, city(2, n=80, extent=420, y0=20))
+    return cam, T, depth, ground, (depth >= 50) & (depth <= 250)
+
+
+def test_cloth_budget_bounds_the_cloth_whatever_the_prediction(shallow):
+    # CSF's cost is cloth nodes x iterations: the -fast variants cap both, so a wide view or
+    # a poor prediction's far values cannot inflate it (protocol 1.1's CSF: 57k-145k nodes).
+    cam, T, depth, ground, inr = shallow
+    good = ssi_prediction(depth, scale=S_BAR, shift=T_BAR)
+    poor = ssi_prediction(depth, scale=S_BAR, shift=T_BAR, noise=0.002, smooth_noise=0.3, seed=1)
+    far = good.copy()
+    far[:60] *= 0.3  # the far rows' disparity cut: pushed up to twice as far (and below ground)
+    unbounded = CSFParams(size=(64, 128))  # protocol 1.1's CSF of the -fast variants
+    budget = CSF_FAST.cloth_budget
+    assert CSF_FAST.iterations <= 30 and budget <= 6144
+    for rel in (good, poor, far):
+        kw = {"s_bar": S_BAR, "t_bar": T_BAR, "max_depth": 250.0}
+        # Only the good prediction's unbounded mask is compared: the others' cloth size is
+        # all that is asked (1 iteration, the seconds of the 500 spared).
+        p = unbounded if rel is good else CSFParams(size=(64, 128), iterations=1)
+        free = csf_ground_mask(rel, cam, T, 62.0, params=p, **kw)
+        fast = csf_ground_mask(rel, cam, T, 62.0, params=CSF_FAST, **kw)
+        assert nodes(free) > 8 * budget
+        assert budget / 1.2 <= nodes(fast) <= budget
+        assert fast.info["cloth_resolution"] > 1.5 and free.info["cloth_resolution"] == 1.5
+        if rel is good:  # the coarser cloth still finds the ground (IoU 0.985 both)
+            assert iou(fast.mask & inr, ground & inr) > 0.97
+            assert (fast.mask == free.mask)[inr].mean() > 0.99
+
+
+def test_cloth_budget_changes_nothing_where_the_cloth_fits(urban):
+    import dataclasses
+
+    T, depth, ground, rel = urban
+    p = CSFParams(size=(64, 128))
+    a = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=p)
+    fits = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR,
+                           params=dataclasses.replace(p, cloth_budget=nodes(a)))  # fmt: skip
+    np.testing.assert_array_equal(a.mask, fits.mask)
+    assert fits.cloth_shape == a.cloth_shape and fits.info["cloth_resolution"] == 1.5
+    quarter = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR,
+                              params=dataclasses.replace(p, cloth_budget=nodes(a) // 4))  # fmt: skip
+    assert nodes(quarter) <= nodes(a) // 4 and quarter.info["cloth_resolution"] > 2.5
+    # The bounded CSF of the -fast variants (30 iterations, time step 1) on this UAVid-like
+    # frame, where its cloth fits the budget: the mask of the unbounded one, nearly.
+    b = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=CSF_FAST)
+    assert b.info["cloth_resolution"] == 1.5 and (a.mask == b.mask).mean() > 0.99
+
+
+@settings(max_examples=200, deadline=None)
+@given(sx=st.floats(1, 5000), sy=st.floats(1, 5000), budget=st.integers(36, 100_000))
+def test_budget_resolution_is_just_coarse_enough(sx, sy, budget):
+    from uavid3d.ground import _budget_resolution, _cloth_nodes
+
+    span = np.array([sx, sy])
+    r = _budget_resolution(span, CSFParams(cloth_budget=budget))
+    assert _cloth_nodes(span, r) <= budget
+    assert (r == 1.5) == (_cloth_nodes(span, 1.5) <= budget)
+    if r > 1.5:  # not coarser than needed by more than one 5 % step
+        assert _cloth_nodes(span, r / 1.05) > budget
+
+
 def test_csf_openmp_runtime_is_limited_to_the_requested_threads():
     """CSF ships its own libgomp: the limit must reach that runtime (OMP_NUM_THREADS is not set
     by the library), or CSF runs on every core and its labels change between identical runs."""
@@ -199,3 +271,16 @@ def test_normals_select_horizontal_surfaces(urban):
     # Box walls are vertical: the normal mask and CSF together give the ground.
     s = csf_ground_mask(rel, CAM, T, 45.0, s_bar=S_BAR, t_bar=T_BAR, params=CSF_FAST)
     assert iou(m & s.mask, ground) > 0.9
+
+
+def test_normals_from_disparity_equal_normals_from_depth(urban):
+    # camera-height's sized path hands the rough disparity itself (no full-size reciprocals).
+    T, depth, ground, rel = urban
+    disp = (S_BAR * rel + T_BAR).astype(np.float32)
+    disp[:5] = 0.0  # invalid: never ground
+    d = np.where(disp > 0, 1.0 / np.where(disp > 0, disp, 1.0), 0.0)
+    for size in ((64, 128), (128, 256), (CAM.height, CAM.width)):
+        a = normals_ground_mask(d, CAM, T, size=size)
+        b = normals_ground_mask(None, CAM, T, size=size, disparity=disp)
+        assert (a == b).mean() > 0.999 and not b[:5].any()
+        assert (b & ground).sum() > 0.5 * ground.sum()

@@ -4,7 +4,8 @@ closed forms, the paper's CSF drops most of the ground (the official CSF's known
 inclined terrain) and ``tandepth-detrend`` keeps nearly all of it, with a lower AbsRel.
 
 The pinned values were measured on this scene (deterministic: CSF on one thread, seeded noise):
-ground kept 0.219 / AbsRel 0.0337 (paper) and 0.964 / 0.0153 (detrend); the tolerances are
+ground kept 0.219 / AbsRel 0.0337 (paper) and 0.976 / 0.0155 (detrend; 0.964 / 0.0153 with
+protocol 1.1's unbounded CSF); the tolerances are
 wide enough for another CSF build, narrow enough to tell the two configurations apart."""
 
 from __future__ import annotations
@@ -69,7 +70,8 @@ def test_tandepth_is_the_paper_csf_and_detrend_the_improvement_on_a_30_percent_s
     print(f"30 % slope: paper CSF keeps {kept_p:.3f}, AbsRel {absrel_p:.4f}; "
           f"detrend keeps {kept_d:.3f}, AbsRel {absrel_d:.4f}")
     assert kept_p == pytest.approx(0.22, abs=0.08) and absrel_p == pytest.approx(0.034, abs=0.008)
-    assert kept_d == pytest.approx(0.96, abs=0.03) and absrel_d == pytest.approx(0.0153, abs=0.004)
+    assert kept_d == pytest.approx(0.976, abs=0.03)
+    assert absrel_d == pytest.approx(0.0155, abs=0.004)
     assert kept_d > kept_p + 0.5 and absrel_d < 0.7 * absrel_p
 
 
@@ -77,8 +79,12 @@ def test_each_variant_differs_from_the_paper_only_where_it_says():
     paper = get_method("tandepth", calibration=CAL)
     fast = get_method("tandepth-fast", calibration=CAL)
     det = get_method("tandepth-detrend", calibration=CAL)
-    assert fast.csf == CSF_FAST == CSFParams(size=(64, 128))
-    assert det.csf == CSF_DETREND == CSFParams(size=(64, 128), detrend="quadratic")
+    # The paper's CSF: the official module's time step and iterations, the cloth the cloud's
+    # extent gives; the variants bound its cost (protocol 1.2) and say so in their parameters.
+    assert (paper.csf.time_step, paper.csf.iterations, paper.csf.cloth_budget) == (0.65, 500, None)
+    bounded = {"time_step": 1.0, "iterations": 30, "cloth_budget": 6144}
+    assert fast.csf == CSF_FAST == CSFParams(size=(64, 128), **bounded)
+    assert det.csf == CSF_DETREND == CSFParams(size=(64, 128), detrend="quadratic", **bounded)
     assert get_method("tandepth-robust", calibration=CAL).csf == CSF_DETREND
     for a, b in ((fast, paper), (det, paper)):
         pa, pb = a.params(), b.params()
@@ -88,7 +94,7 @@ def test_each_variant_differs_from_the_paper_only_where_it_says():
     assert get_method("camera-height-detrend", calibration=CAL).csf == CSF_DETREND
     # A dict overrides the variant's own defaults, not the paper's.
     assert get_method("tandepth-fast", calibration=CAL, csf={"detrend": "plane"}).csf == \
-        CSFParams(size=(64, 128), detrend="plane")
+        CSFParams(size=(64, 128), detrend="plane", **bounded)
 
 
 def test_variants_are_registered_with_their_facts_and_in_the_protocol():

@@ -235,3 +235,24 @@ def test_semantic_ground_replaces_csf_and_labels_decide(tmp_path):
         assert bad.fallback is None and max_rel_err(bad, depth) > 3 * max_rel_err(good, depth), name
         none = m.recover(rel, Frame(CAM, Tw, agl=45.0, depth_range=RANGE, tiles=tiles))
         assert none.fallback is not None and "no semantic labels" in none.reason, name
+
+
+def test_camera_height_fit_is_least_squares_on_its_ground_in_range(tmp_path):
+    # The fit runs on the anchors alone (not the full arrays): the same least squares, exactly.
+    from uavid3d.align import lsq_scale_shift
+    from uavid3d.ground import flat_ground_disparity
+    from uavid3d.scaling.base import frame_disparity
+    from uavid3d.scaling.common import in_range
+
+    Tw, depth, ground, tiles, _ = city_world(tmp_path)
+    rel = ssi_prediction(depth, scale=S, shift=T, noise=0.01, seed=2)  # not an exact fit
+    for name in ("camera-height", "camera-height-fast"):
+        m = get_method(name, calibration=CAL_OFF)
+        f = Frame(CAM, Tw, agl=45.0, depth_range=RANGE)
+        r = m.recover(rel, f)
+        hs = flat_ground_disparity(CAM, Tw, 45.0)
+        with np.errstate(divide="ignore"):
+            mask = m.ground(frame_disparity(rel, f), f, 45.0) & (hs > 0) & in_range(1 / hs, RANGE)
+        s, t = lsq_scale_shift(rel, hs, mask)
+        assert r.ok and r.fallback is None and r.n_anchors == int(mask.sum()) > 1000
+        assert (r.scale, r.shift) == (s, t)

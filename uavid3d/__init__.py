@@ -5,4 +5,4 @@ units, datums, file formats) are in ``docs/conventions.md``.
 """
 
 __version__ = "0.1.0"
-PROTOCOL_VERSION = "1.1"  # leaderboard/protocol.yaml; docs/protocol.md, "Versions"
+PROTOCOL_VERSION = "1.2"  # leaderboard/protocol.yaml; docs/protocol.md, "Versions"

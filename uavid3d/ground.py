@@ -23,8 +23,12 @@ the one ``tandepth`` and ``camera-height`` run):
 Beyond the paper, as options (off in the defaults except the guards): CSF on a downsampled
 depth map (``size``, the Discussion's speed-up, 64x128 in ``tandepth-fast``), its mask brought
 back to full size (nearest); removing the terrain's trend before CSF (``detrend``, in
-``tandepth-detrend``). Always, and not in the paper: far points (sky, horizon) and outliers that
-would inflate CSF's bounding box -- and with it the cloth it allocates -- are dropped first;
+``tandepth-detrend``); a bounded cost (``cloth_budget`` nodes, coarsening the cloth where the
+cloud's extent would need more, with few iterations of a larger time step; in both), since
+CSF's cost is cloth nodes x iterations, and both grow with the view's extent and with a poor
+prediction (a stretched cloud, a cloth that never settles). Always, and not in the paper: far
+points (sky, horizon) and outliers that would inflate CSF's bounding box -- and with it the
+cloth it allocates -- are dropped first;
 stdout of the C++ code is silenced at the file-descriptor level; CSF runs on one OpenMP thread,
 which makes it deterministic; ``cloth_nodes.txt`` is never written.
 """
@@ -118,6 +122,11 @@ class CSFParams:
         threads: OpenMP threads of CSF; 1 makes it deterministic.
         detrend: remove the terrain's quadratic ("quadratic") or plane ("plane") trend before
             CSF, or not ("none", the paper, default); see :func:`detrend_terrain`.
+        cloth_budget: at most this many cloth nodes: a cloud whose extent would need more
+            (a shallow view, the far values of a poor prediction) gets a coarser cloth instead
+            (:func:`_budget_resolution`; the resolution used is ``info["cloth_resolution"]``).
+            With ``iterations`` it bounds CSF's cost (nodes x iterations) whatever the cloud.
+            None (default, the paper) = the cloth the cloud's extent gives.
     """
 
     cloth_resolution: float = 1.5
@@ -136,14 +145,21 @@ class CSFParams:
     threads: int = 1
     detrend: str = "none"
     detrend_bin_m: float = 10.0
+    cloth_budget: int | None = None
 
 
 # The configurations beyond the paper that have their own method names (docs/protocol.md):
 # CSF at 64x128 (the paper's Discussion speed-up; ``tandepth-fast``, ``camera-height-fast``) and
 # that plus a quadratic detrend (``tandepth-detrend``, ``camera-height-detrend``,
-# ``tandepth-robust``; the defaults of protocol 1.0).
-CSF_FAST = CSFParams(size=(64, 128))
-CSF_DETREND = CSFParams(size=(64, 128), detrend="quadratic")
+# ``tandepth-robust``). Both bound CSF's cost (protocol 1.2): at most 6144 cloth nodes and 30
+# iterations, with a time step of 1.0 so that the cloth settles within them. Measured on the
+# synthetic presets at 512x1024 (docs/protocol.md, "The bounded CSF of the 64x128 variants"):
+# the unbounded cloth reaches 61k nodes on a shallow view with a poor prediction (up to 1.5 s
+# per frame, 500 iterations without settling); the bounded one 9-17 ms of CSF per frame on the
+# views of ``uavid3d perf methods``.
+_BOUNDED = {"time_step": 1.0, "iterations": 30, "cloth_budget": 6144}
+CSF_FAST = CSFParams(size=(64, 128), **_BOUNDED)
+CSF_DETREND = CSFParams(size=(64, 128), detrend="quadratic", **_BOUNDED)
 
 
 @dataclass
@@ -342,6 +358,26 @@ def _guarded_cloud(depth, valid, camera, cam_from_world, expected_central, param
     return P, lin, n0 - len(P)
 
 
+def _cloth_nodes(span, res) -> float:
+    """Nodes of the cloth CSF lays over a cloud of xy extent ``span`` (bounding box), an upper
+    bound of CSF's own count (``floor(extent / res) + 4`` per axis)."""
+    return float((np.floor(span[0] / res) + 5) * (np.floor(span[1] / res) + 5))
+
+
+def _budget_resolution(span, p: CSFParams) -> float:
+    """The cloth resolution: ``p.cloth_resolution``, or, where that cloth would have more nodes
+    than ``cloth_budget`` (at least 36), a coarser one: times the square root of the node ratio,
+    then 2 % steps until the cloth fits."""
+    res = float(p.cloth_resolution)
+    if not p.cloth_budget or _cloth_nodes(span, res) <= p.cloth_budget:
+        return res
+    budget = max(int(p.cloth_budget), 36)
+    res *= max(1.0, float(np.sqrt(_cloth_nodes(span, res) / budget)))
+    while _cloth_nodes(span, res) > budget:
+        res *= 1.02
+    return res
+
+
 def csf_ground_mask(rel: np.ndarray, camera: Camera, cam_from_world, agl: float, *,
                     s_bar: float, t_bar: float, params: CSFParams | None = None,
                     max_depth: float | None = None) -> GroundResult:  # fmt: skip
@@ -384,13 +420,14 @@ def csf_ground_mask(rel: np.ndarray, camera: Camera, cam_from_world, agl: float,
     if len(P) < 10:
         raise GroundError(f"only {len(P)} valid points for CSF")
     span = P.max(0) - P.min(0)
-    nodes = (int(span[0] / p.cloth_resolution) + 5, int(span[1] / p.cloth_resolution) + 5)
+    res = _budget_resolution(span, p)
+    nodes = (int(span[0] / res) + 5, int(span[1] / res) + 5)
     if nodes[0] * nodes[1] > p.max_cloth_nodes:
         raise GroundError(f"CSF cloth of {nodes[0]}x{nodes[1]} nodes exceeds max_cloth_nodes="
                           f"{p.max_cloth_nodes} (extent {span[0]:.0f}x{span[1]:.0f} m)")  # fmt: skip
     P, trend = detrend_terrain(P, p.detrend, bin_m=p.detrend_bin_m)
     # Step 4: CSF on the cf-scaled cloud with the metric parameters.
-    flag = run_csf(P, cloth_resolution=p.cloth_resolution, class_threshold=p.class_threshold,
+    flag = run_csf(P, cloth_resolution=res, class_threshold=p.class_threshold,
                    rigidness=p.rigidness, time_step=p.time_step, iterations=p.iterations,
                    slope_smooth=p.slope_smooth, threads=p.threads)  # fmt: skip
     small = np.zeros(h * w, bool)
@@ -403,12 +440,13 @@ def csf_ground_mask(rel: np.ndarray, camera: Camera, cam_from_world, agl: float,
         if not small_ok.all():
             full &= np.isfinite(rel)
     return GroundResult(full, small, float(cf), expected, int(len(P)), int(dropped), nodes,
-                        {"size": [h, w], "params": p.__dict__.copy(), "trend": trend})  # fmt: skip
+                        {"size": [h, w], "params": p.__dict__.copy(), "trend": trend,
+                         "cloth_resolution": res})  # fmt: skip
 
 
-def normals_ground_mask(depth: np.ndarray, camera: Camera, cam_from_world, *,
-                        max_angle_deg: float = 25.0, size: tuple[int, int] | None = (64, 128)
-                        ) -> np.ndarray:  # fmt: skip
+def normals_ground_mask(depth: np.ndarray | None, camera: Camera, cam_from_world, *,
+                        max_angle_deg: float = 25.0, size: tuple[int, int] | None = (64, 128),
+                        disparity: np.ndarray | None = None) -> np.ndarray:  # fmt: skip
     """Pixels whose surface normal is within ``max_angle_deg`` of world up (the
     camera-height method's ground selection; paper: "normals close to ideal ground normal").
 
@@ -416,13 +454,25 @@ def normals_ground_mask(depth: np.ndarray, camera: Camera, cam_from_world, *,
     image rows and columns, rotated to world axes by the pose. They are computed at ``size``
     (area-averaged disparity; also a smoothing of the prediction's pixel noise) and brought back
     to the input size (nearest). Returns (H, W) bool; invalid depth is never ground.
+    With ``size``, ``disparity`` (1 / depth, <= 0 or non-finite = invalid) may replace
+    ``depth``: the same mask without the full-resolution reciprocals.
     """
-    d = np.asarray(depth, np.float64)
-    H, W = d.shape
-    ok = np.isfinite(d) & (d > 0)
+    if disparity is not None and size is not None:
+        disp = np.asarray(disparity, np.float32)
+        ok = np.isfinite(disp) & (disp > 0)
+        disp = np.where(ok, disp, np.float32(0))
+        H, W = disp.shape
+        d = None
+        if tuple(size) == (H, W):
+            d = np.where(ok, 1.0 / np.where(ok, disp, 1.0), 0.0)
+    else:
+        d = np.asarray(depth, np.float64)
+        H, W = d.shape
+        ok = np.isfinite(d) & (d > 0)
     if size is not None and tuple(size) != (H, W):
         h, w = int(size[0]), int(size[1])
-        disp = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0).astype(np.float32)
+        if d is not None:
+            disp = np.where(ok, 1.0 / np.where(ok, d, 1.0), 0.0).astype(np.float32)
         ds = cv2.resize(disp, (w, h), interpolation=cv2.INTER_AREA).astype(np.float64)
         oks = cv2.resize(ok.astype(np.float32), (w, h), interpolation=cv2.INTER_AREA) > 0.999
         ds = np.where(oks & (ds > 0), 1.0 / np.where(ds > 0, ds, 1.0), 0.0)

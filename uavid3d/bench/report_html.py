@@ -92,7 +92,8 @@ def _csf(out: Path, tables) -> tuple[str, str]:
             deltas.append((g.title.split(" (")[0], b["sq_rel"] - a["sq_rel"], b["rmse"] - a["rmse"]))
     size = "x".join(str(v) for v in t.get("size") or [])
     lines = [f"Adapted CSF on {len(t['frames'])} frames of {t['model']} ({size} px, {t.get('cpu')} CPU cores): "
-             f"full resolution {med.get('full', float('nan')):.0f} ms, 64x128 {med.get('64x128', float('nan')):.0f} ms "
+             f"full resolution {med.get('full', float('nan')):.0f} ms, 64x128 {med.get('64x128', float('nan')):.0f} ms, "
+             f"64x128 with the bounded cloth of protocol 1.2 {med.get('64x128-bounded', float('nan')):.0f} ms "
              f"(median per frame, the CSF call alone, timed one after the other on the same frames). Paper (Intel i7-6700K, UFO Depth Oveselu): {PAPER_CSF['full_ms']} ms -> "
              f"{PAPER_CSF['fast_ms']} ms, SqRel +{PAPER_CSF['sq_rel_increase']}, RMSE +{PAPER_CSF['rmse_increase']}."]  # fmt: skip
     rows = [["model, scene", "SqRel increase (tandepth-fast - tandepth)", "RMSE increase"]]

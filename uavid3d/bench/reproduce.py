@@ -228,7 +228,10 @@ def _csf_timing(inp: Inputs, out: Path, cals: dict, n_frames: int = 16) -> None:
         for item in iter_frames(inp.data, p, max_frames=per_scene):
             rec, rel = item.record, to_disparity(item.rel, p.kind)
             row = {"scene": item.scene.scene_id, "frame_id": rec.frame_id}
-            for label, params in (("full", CSFParams()), ("64x128", CSF_FAST)):
+            # The paper's Discussion speed-up is the resolution alone; CSF_FAST also bounds the
+            # cloth (protocol 1.2), timed beside it.
+            for label, params in (("full", CSFParams()), ("64x128", CSFParams(size=(64, 128))),
+                                  ("64x128-bounded", CSF_FAST)):  # fmt: skip
                 t0 = time.perf_counter()
                 try:
                     g = csf_ground_mask(rel, rec.camera, rec.cam_from_world, rec.agl_m, s_bar=c.scale,
@@ -240,7 +243,7 @@ def _csf_timing(inp: Inputs, out: Path, cals: dict, n_frames: int = 16) -> None:
             rows.append(row)
             if len(rows) >= n_frames:
                 break
-        summary = {k: float(np.median([r[f"{k}_ms"] for r in rows])) for k in ("full", "64x128")} if rows else {}
+        summary = {k: float(np.median([r[f"{k}_ms"] for r in rows])) for k in ("full", "64x128", "64x128-bounded")} if rows else {}
         atomic_write_json(tmp / "timing.json", {"model": model, "frames": rows, "median_ms": summary,
                                                 "size": [int(v) for v in item.gt.shape] if rows else None,
                                                 "cpu": os.cpu_count()})  # fmt: skip

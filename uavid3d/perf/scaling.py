@@ -177,56 +177,108 @@ def _bench_flat_urban(repeat: int) -> dict:
 ONLINE = ("fixed", "camera-height", "camera-height-fast", "camera-height-detrend", "tandepth",
           "tandepth-fast", "tandepth-detrend", "tandepth-robust")  # fmt: skip
 FULL_RES_CSF = ("camera-height", "tandepth")  # the paper's configuration: reported apart
+# The views: the benchmark frame (UAVid-like, 45 deg, 30-150 m) and a shallow one like
+# flat-shallow / UFO Depth Chilia (62 m AGL, 30 deg below the horizon, 50-250 m), whose wide
+# footprint is what made the unbounded CSF cloth large.
+VIEWS = {"uavid": ([0.0, 0.0, 45.0], [0.0, 45.0, 0.0], (30.0, 150.0), 45.0),
+         "shallow": ([0.0, 0.0, 62.0], [0.0, 107.4, 0.0], (50.0, 250.0), 62.0)}  # fmt: skip
+# Protocol 1.1's CSF of the -fast variants (no bound on the cloth or the iterations): the
+# baseline the bounded CSF (1.2) is measured against, in the same run.
+UNBOUNDED = {"time_step": 0.65, "iterations": 500, "cloth_budget": None}
 
 
-def _method(name: str, cal):
+def _method(name: str, cal, **kw):
     from ..scaling import get_method, method_info
 
-    return get_method(name, **({"calibration": cal} if method_info(name).needs_calibration else {}))
+    cal_kw = {"calibration": cal} if method_info(name).needs_calibration else {}
+    return get_method(name, **cal_kw, **kw)
 
 
-def _time_method(m, rel, frame, repeat: int) -> float:
+def _time_method(m, rel, frame, repeat: int, cpu: dict | None = None, key: str = "") -> float:
+    """Median wall ms of ``m`` on a fresh frame; with ``cpu``, also its median CPU ms (one
+    thread: the per-core figure, which other jobs on a shared machine do not inflate) there."""
     n = max(3, repeat // 10) if m.name in FULL_RES_CSF else repeat
-    return round(median_ms(lambda: m.recover(rel, frame()), n, warmup=1), 2)
+    wall = round(median_ms(lambda: m.recover(rel, frame()), n, warmup=1), 2)
+    if cpu is not None:
+        cpu[key or m.name] = round(median_cpu_ms(lambda: m.recover(rel, frame()), n), 2)
+    return wall
+
+
+def view_frame(view: str, seed: int = 0):
+    """(camera, pose, depth, good rel, poor rel, depth range, AGL) of a view of ``VIEWS``: the
+    good prediction as :func:`bench_frame`'s, the poor one a 30 % smooth warp (ssl-like)."""
+    from ..camera import Camera, look_at
+    from ..scaling.analytic import city, render, ssi_prediction
+
+    eye, target, rng, agl = VIEWS[view]
+    cam = Camera.from_fov(72.0, 1024, 512)
+    T = look_at(eye, target)
+    wide = view != "uavid"  # the same building density over the larger footprint
+    scene = city(seed, n=160, extent=420, y0=20) if wide else city(seed, n=45, extent=220, y0=15)
+    depth, _ = render(cam, T, scene)
+    kw = {"scale": 0.018, "shift": 0.0012, "noise": 0.002, "seed": seed}
+    good = ssi_prediction(depth, smooth_noise=0.03, **kw)
+    poor = ssi_prediction(depth, smooth_noise=0.3, **kw)
+    return cam, T, depth, good, poor, rng, agl
+
+
+def _view_rows(view, cal, store, repeat) -> dict:
+    """Per prediction: ms of every online method, of the -fast variants with protocol 1.1's
+    unbounded CSF (``*_unbounded``) and the ratio, and the cloth nodes of each CSF."""
+    from ..bench.evaluate_workers import FrameTiles
+    from ..ground import CSF_FAST, CSFParams, csf_ground_mask
+    from ..scaling import Frame
+
+    cam, T, depth, good, poor, rng, agl = view_frame(view)
+    out = {}
+    for label, r in (("good", good), ("poor", poor)):
+        def frame():
+            return Frame(cam, T, agl=agl, depth_range=rng, tiles=FrameTiles(store))
+
+        cpu: dict = {}
+        row = {name: _time_method(_method(name, cal), r, frame, repeat,
+                                  None if name in FULL_RES_CSF else cpu) for name in ONLINE}  # fmt: skip
+        for name in ("camera-height-fast", "tandepth-fast"):
+            old, key = _method(name, cal, csf=UNBOUNDED), name + "_unbounded"
+            row[key] = _time_method(old, r, frame, max(3, repeat // 10), cpu, key)
+            row[name + "_ratio"] = round(row[key] / row[name], 2)
+            cpu[name + "_ratio"] = round(cpu[key] / cpu[name], 2)
+        row["cpu_ms"] = cpu
+        for key, p in (("paper", CSFParams()), ("fast", CSF_FAST),
+                       ("fast_unbounded", CSFParams(size=(64, 128)))):  # fmt: skip
+            g = csf_ground_mask(r, cam, T, agl, s_bar=cal["scale"], t_bar=cal["shift"], params=p,
+                                max_depth=rng[1])  # fmt: skip
+            row[f"csf_cloth_nodes_{key}"] = int(g.cloth_shape[0] * g.cloth_shape[1])
+        out[label] = row
+    return out
 
 
 @benchmark("methods")
 def _bench_methods(repeat: int) -> dict:
-    """ms per 512x1024 frame of every online method alone (a fresh frame each run: nothing
-    shared), on the benchmark frame with a foundation-model-like prediction (``good``) and a
-    poorer one (``poor``: a 30 % smooth warp, as the ssl-like model), with the CSF cloth each
-    gives; and the demo's methods on one frame as ``uavid3d evaluate`` runs them (one shared
-    frame: one CSF per configuration, one tile query), next to the same without the per-frame
-    tile memo (each tandepth variant querying the tiles itself, as before)."""
+    """ms per 512x1024 frame (wall, and CPU in ``cpu_ms``) of every online method alone (a fresh
+    frame each run: nothing shared), on two views (``VIEWS``) with a foundation-model-like
+    prediction (``good``) and a poorer one (``poor``: a 30 % smooth warp, as the ssl-like
+    model), with the CSF cloth each gives, the -fast variants also with protocol 1.1's unbounded
+    CSF; and the demo's methods on the benchmark frame as ``uavid3d evaluate`` runs them (one
+    shared frame: one CSF per configuration, one tile query), next to the same without the
+    per-frame tile memo."""
     from ..bench.evaluate_workers import FrameTiles
     from ..demo import DEMO_METHODS
     from ..geo.tiles import TileStore, WorldFrame
-    from ..ground import csf_ground_mask
     from ..scaling import Frame, is_offline
-    from ..scaling.analytic import ssi_prediction
 
     cam, T, depth, rel, pts, cal = bench_frame()
-    poor = ssi_prediction(depth, scale=0.018, shift=0.0012, noise=0.002, smooth_noise=0.3)
-    rng = (30.0, 150.0)
     out: dict = {"image": "512x1024", "full_res_csf": list(FULL_RES_CSF)}
     with tempfile.TemporaryDirectory() as tmp:
         store = TileStore.write(tmp, pts, frame=WorldFrame("EPSG:32632", (0, 0, 0), "?"),
                                 tile_size=250.0)  # fmt: skip
-
-        def frame(memo=True):
-            tiles = FrameTiles(store) if memo else store
-            return Frame(cam, T, agl=45.0, depth_range=rng, tiles=tiles)
-
-        for label, r in (("good", rel), ("poor", poor)):
-            row = {name: _time_method(_method(name, cal), r, frame, repeat) for name in ONLINE}
-            g = csf_ground_mask(r, cam, T, 45.0, s_bar=cal["scale"], t_bar=cal["shift"],
-                                max_depth=rng[1])  # fmt: skip
-            row["csf_cloth_nodes"] = int(g.cloth_shape[0] * g.cloth_shape[1])
-            out[label] = row
+        for view in VIEWS:
+            out[view] = _view_rows(view, cal, store, repeat)
         demo = [_method(n, cal) for n in DEMO_METHODS if not is_offline(n)]
 
         def demo_frame(memo):
-            f = frame(memo)
+            f = Frame(cam, T, agl=45.0, depth_range=(30.0, 150.0),
+                      tiles=FrameTiles(store) if memo else store)  # fmt: skip
             for m in demo:
                 m.recover(rel, f)
 
@@ -234,6 +286,7 @@ def _bench_methods(repeat: int) -> dict:
         out["demo_frame_ms"] = round(median_ms(lambda: demo_frame(True), n, warmup=1), 2)
         out["demo_frame_no_tile_memo_ms"] = round(median_ms(lambda: demo_frame(False), n,
                                                             warmup=1), 2)  # fmt: skip
-    out["under_50ms"] = {k: v < 50 for k, v in out["good"].items()
-                         if k in ONLINE and k not in FULL_RES_CSF}  # fmt: skip
+    # The target (per frame, one core) on the CPU figures; the wall ones are beside them.
+    out["under_50ms"] = {f"{v}/{p}/{k}": out[v][p]["cpu_ms"][k] < 50 for v in VIEWS
+                         for p in ("good", "poor") for k in ONLINE if k not in FULL_RES_CSF}  # fmt: skip
     return out

@@ -74,9 +74,14 @@ class CameraHeight(Fallback, Method):
             m &= csf_mask(x, frame, agl, cal, self.csf).mask
         if self.use_normals:
             rough = cal.scale * x + cal.shift
-            depth = np.where(rough > 0, 1.0 / np.where(rough > 0, rough, 1.0), 0.0)
-            m &= normals_ground_mask(depth, frame.camera, frame.cam_from_world,
-                                     max_angle_deg=self.max_normal_angle, size=self.csf.size)  # fmt: skip
+            kw = {"max_angle_deg": self.max_normal_angle, "size": self.csf.size}
+            if self.csf.size is not None:  # normals on the downsampled rough disparity
+                g = normals_ground_mask(None, frame.camera, frame.cam_from_world,
+                                        disparity=rough, **kw)  # fmt: skip
+            else:
+                depth = np.where(rough > 0, 1.0 / np.where(rough > 0, rough, 1.0), 0.0)
+                g = normals_ground_mask(depth, frame.camera, frame.cam_from_world, **kw)
+            m &= g
         return m
 
     def recover(self, rel, frame: Frame) -> ScaleResult:
@@ -89,10 +94,12 @@ class CameraHeight(Fallback, Method):
             g = self.ground(x, frame, agl)
         except (GroundError, FitError) as e:
             return self._fallback_result(rel, frame, f"ground segmentation failed: {e}")
-        with np.errstate(divide="ignore"):
-            m = g & (hstar > 0) & in_range(1.0 / hstar, frame.depth_range)
+        # The anchors first, then the range test and the fit on them alone: the same values
+        # in the same order as on the full arrays, without converting every pixel.
+        idx = np.flatnonzero(g & (hstar > 0))
+        xa, ha = np.ravel(x)[idx], hstar.ravel()[idx]
         try:
-            s, t, n = fit(x, hstar, m, min_points=self.min_pixels)
+            s, t, n = fit(xa, ha, in_range(1.0 / ha, frame.depth_range), min_points=self.min_pixels)
         except FitError as e:
             return self._fallback_result(rel, frame, f"camera-height fit: {e}")
         return ScaleResult(aligned_to_depth(s * x + t, frame.depth_range[1]), s, t, n,
@@ -104,9 +111,11 @@ class CameraHeight(Fallback, Method):
 class CameraHeightFast(CameraHeight):
     """``camera-height`` with CSF and the normals on the depth map downsampled to 64x128 (the
     paper's Discussion speed-up, applied to both; the normals' area average also smooths the
-    prediction's pixel noise) and the masks brought back to full size. Synthetic Table I
-    (docs/protocol.md): AbsRel within 0.0004 of ``camera-height`` on
-    flat-urban and hilly-mixed, hilly-lake a/b -0.0015 / +0.0017."""
+    prediction's pixel noise) and the masks brought back to full size, CSF's cost bounded
+    (protocol 1.2, :data:`uavid3d.ground.CSF_FAST`: at most 6144 cloth nodes, 30 iterations):
+    ~30-50 ms per 512x1024 frame on one core whatever the view and the prediction, where the
+    paper's configuration takes 0.2-14 s. Synthetic Table I (docs/protocol.md): AbsRel within
+    0.0007 of ``camera-height`` on flat-urban and hilly-mixed, hilly-lake a/b -0.081 / -0.007."""
 
     name = "camera-height-fast"
     csf_default = CSF_FAST
@@ -115,11 +124,10 @@ class CameraHeightFast(CameraHeight):
 @register_method
 @dataclass
 class CameraHeightDetrend(CameraHeight):
-    """``camera-height-fast`` plus the quadratic detrend before CSF (not in the paper): what
-    ``camera-height`` meant in protocol 1.0. Synthetic Table I (docs/protocol.md):
-    AbsRel within 0.0004 of ``camera-height`` on
-    flat-urban and hilly-mixed, hilly-lake a/b -0.083 / -0.012 (0.272 / 0.200 instead of
-    0.355 / 0.211)."""
+    """``camera-height-fast`` plus the quadratic detrend before CSF (not in the paper):
+    protocol 1.0's ``camera-height``, with the bounded CSF of 1.2. Synthetic Table I
+    (docs/protocol.md): AbsRel within 0.0004 of ``camera-height`` on flat-urban and hilly-mixed,
+    hilly-lake a/b -0.081 / -0.012 (0.274 / 0.200 instead of 0.355 / 0.211)."""
 
     name = "camera-height-detrend"
     csf_default = CSF_DETREND

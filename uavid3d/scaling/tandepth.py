@@ -148,9 +148,11 @@ class TanDepth(Fallback, Method):
 class TanDepthFast(TanDepth):
     """``tandepth`` with CSF on the depth map downsampled to 64x128 (area average) and its mask
     brought back to full size (nearest): the paper's Discussion speed-up ("CSF Speed-up"; there
-    253 -> 90 ms, SqRel +0.004, RMSE +0.035 on Oveselu). The only difference from the paper's
-    configuration. Synthetic Table I (docs/protocol.md): AbsRel within 0.0001 of ``tandepth`` on
-    flat-urban and hilly-mixed, hilly-lake a/b +0.0046 / -0.0014 (0.0887 / 0.0467)."""
+    253 -> 90 ms, SqRel +0.004, RMSE +0.035 on Oveselu), with CSF's cost bounded (protocol 1.2,
+    :data:`uavid3d.ground.CSF_FAST`: at most 6144 cloth nodes, 30 iterations of time step 1.0).
+    Synthetic Table I (docs/protocol.md): AbsRel within 0.0003 of ``tandepth`` on flat-urban
+    and hilly-mixed, hilly-lake a/b -0.034 / -0.009 (0.050 / 0.040: the cloth settles on the
+    hills within its iterations, where the paper's does not)."""
 
     name = "tandepth-fast"
     csf_default = CSF_FAST
@@ -162,11 +164,11 @@ class TanDepthDetrend(TanDepth):
     """``tandepth-fast`` plus the terrain's quadratic trend removed before CSF
     (:func:`uavid3d.ground.detrend_terrain`; not in the paper): the official CSF drops most of
     a sloped ground (an analytic 30 % slope: the paper's CSF keeps 22 % of the ground, this
-    96 %, AbsRel 0.034 -> 0.015; tests/test_paper_configuration.py). Two differences from the
-    paper: CSF at 64x128 and the detrend; this is what ``tandepth`` meant in protocol 1.0.
-    Synthetic Table I (docs/protocol.md): AbsRel within 0.0001 of ``tandepth`` on flat-urban
-    and hilly-mixed, hilly-lake a/b -0.036 / -0.013 (0.048 / 0.035 instead of 0.084 / 0.048):
-    the hills are where the detrend matters."""
+    98 %, AbsRel 0.034 -> 0.0155; tests/test_paper_configuration.py). Differences from the
+    paper: CSF at 64x128 with ``tandepth-fast``'s bounded cost, and the detrend; protocol 1.0's
+    ``tandepth`` (with an unbounded CSF). Synthetic Table I (docs/protocol.md): AbsRel within
+    0.0002 of ``tandepth`` on flat-urban and hilly-mixed, hilly-lake a/b -0.035 / -0.013
+    (0.049 / 0.035 instead of 0.084 / 0.048): the hills are where the detrend matters."""
 
     name = "tandepth-detrend"
     csf_default = CSF_DETREND
@@ -191,9 +193,9 @@ def _window_range(x: np.ndarray, index: np.ndarray, k: int) -> tuple[np.ndarray,
 @register_method
 @dataclass
 class TanDepthRobust(TanDepth):
-    """``tandepth-detrend`` (CSF at 64x128 with the quadratic detrend: its CSF is unchanged
-    since protocol 1.0) with edge-rejected anchors, a Tukey fit and the unmasked fallback
-    (module docstring). Synthetic Table I (docs/protocol.md): AbsRel within 0.0006 of
+    """``tandepth-detrend`` (CSF at 64x128 with the quadratic detrend and, since protocol 1.2,
+    a bounded cost) with edge-rejected anchors, a Tukey fit and the unmasked fallback
+    (module docstring). Synthetic Table I (docs/protocol.md): AbsRel within 0.0013 of
     ``tandepth-detrend`` everywhere (hilly-lake a/b 0.050 / 0.035). ``edge_tol``: largest
     relative variation of the aligned disparity in ``edge_window`` around an anchor; ``loss``:
     "tukey" or "huber"."""
