@@ -24,16 +24,23 @@ a label file have none); the ``publish`` stage warps them onto the published fra
 per sequence how source pixels map to the frames (source camera or scale), which the
 georeferencing stage needs for GCP observations.
 
-Memory: images are read one per task; a video is decoded sequentially in one task per
-sequence (``grab`` skips the frames that are not sampled without decoding them into arrays), so
-a 4K sequence is never held in memory.
+Memory: images are read one per task; a video is streamed in one task per sequence: every
+frame is ``grab``-bed (decoded: inter-coded frames need their predecessors; no seeking, which
+OpenCV does not do exactly for every codec), only the sampled ones are ``retrieve``-d into one
+reused buffer, resized and written before the next, so a 4K video costs one frame of memory.
+Their timings and peak memory go to the log and to the hidden ``OUT/.video_timings.json``, which
+the stage's record does not hash (:func:`uavid3d.records.output_files`): outputs stay
+byte-identical between runs.
 """
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
+import logging
 import re
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -46,7 +53,10 @@ from .common import RecipeError, image_size, list_images
 if TYPE_CHECKING:  # type hints only: the stage does not run the recipe parser
     from .recipe import Recipe
 
-__all__ = ["confs", "main", "plan_frames", "read_frames_json", "CAMERA_MODEL_PARAMS"]
+__all__ = ["confs", "main", "plan_frames", "read_frames_json", "CAMERA_MODEL_PARAMS", "TIMINGS_FILE"]
+
+log = logging.getLogger(__name__)
+TIMINGS_FILE = ".video_timings.json"  # hidden: not an output (see the module docstring)
 
 confs = {
     # The dataset's default: the paper's 512x1024 assets.
@@ -61,14 +71,9 @@ class _ModelParams(dict):
         if not dict.__len__(self):
             import pycolmap
 
-            for name in pycolmap.CameraModelId.__members__:
-                if name == "INVALID":
-                    continue
-                try:
-                    cam = pycolmap.Camera.create_from_model_name(0, name, 1.0, 10, 10)
-                    self[name] = len(cam.params)
-                except Exception:  # models pycolmap cannot create (none today)
-                    pass
+            for name in (n for n in pycolmap.CameraModelId.__members__ if n != "INVALID"):
+                with contextlib.suppress(Exception):  # models pycolmap cannot create (none today)
+                    self[name] = len(pycolmap.Camera.create_from_model_name(0, name, 1.0, 10, 10).params)
 
     def __contains__(self, k):
         self._fill()
@@ -210,7 +215,7 @@ def _undistorter(cam_json: str):
 
 
 def _process(rgb: np.ndarray, cam_json: str | None, out_hw, interp: str) -> np.ndarray:
-    """Undistort (when a distorted camera is given) and resize one RGB frame."""
+    """Undistort (when a distorted camera is given) and resize one RGB (or BGR) frame."""
     import cv2
 
     if cam_json is not None:
@@ -226,10 +231,11 @@ def _process(rgb: np.ndarray, cam_json: str | None, out_hw, interp: str) -> np.n
     return np.ascontiguousarray(rgb)
 
 
-def _write_png(path: Path, rgb: np.ndarray, compression: int) -> None:
+def _write_png(path: Path, rgb: np.ndarray, compression: int, *, bgr: bool = False) -> None:
+    """``rgb`` as a PNG (``bgr``: the array is already in OpenCV's channel order)."""
     import cv2
 
-    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+    ok, buf = cv2.imencode(".png", rgb if bgr else cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
                            [cv2.IMWRITE_PNG_COMPRESSION, compression])  # fmt: skip
     if not ok:
         raise RuntimeError(f"{path}: PNG encoding failed")
@@ -260,32 +266,44 @@ def image_task(src: str, dst: str, expect_wh, cam_json, out_hw, interp, compress
     return dst
 
 
-def video_task(src: str, indices: list[int], dsts: list[str], cam_json, out_hw, interp, compression) -> int:
-    """The sampled frames of one video, decoded in order (``grab`` for skipped frames)."""
+def video_task(src: str, indices: list[int], dsts: list[str], cam_json, out_hw, interp, compression) -> dict:
+    """The sampled frames of one video, streamed (every frame grabbed in order, the sampled ones
+    retrieved, resized, written). Returns timings: seconds of ``grab`` (all frames), ``retrieve``,
+    ``process`` (undistort + resize) and ``write``, the task process's peak memory, and per
+    written frame id its decode ms (grab + retrieve)."""
     import cv2
 
     todo = {i: d for i, d in zip(indices, dsts, strict=True) if not Path(d).exists()}
-    if not todo:
-        return 0
-    cap = cv2.VideoCapture(src)
-    last = max(todo)
-    i = 0
-    written = 0
+    st = {"grab_s": 0.0, "retrieve_s": 0.0, "process_s": 0.0, "write_s": 0.0, "frames": {}, "peak_rss_mb": None}
+    clock, last, i, buf = time.perf_counter, max(todo, default=-1), 0, None
+    t_start, cap = clock(), cv2.VideoCapture(src) if todo else None
     try:
         while i <= last:
+            t0 = clock()
             if not cap.grab():
                 raise RecipeError(f"{src}: video ended at frame {i}, before frame {last}")
+            t1 = clock()
             if i in todo:
-                ok, bgr = cap.retrieve()
+                ok, buf = cap.retrieve(buf)
                 if not ok:
                     raise RecipeError(f"{src}: cannot decode frame {i}")
-                rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-                _write_png(Path(todo[i]), _process(rgb, cam_json, out_hw, interp), compression)
-                written += 1
+                t2 = clock()
+                # Undistortion and resizing work per channel: the frame stays in OpenCV's BGR
+                # order (the same bytes as through RGB, two 4K colour conversions fewer).
+                img = _process(buf, cam_json, out_hw, interp)
+                t3 = clock()
+                _write_png(Path(todo[i]), img, compression, bgr=True)
+                for k, dt in (("retrieve_s", t2 - t1), ("process_s", t3 - t2), ("write_s", clock() - t3)):
+                    st[k] += dt
+                st["frames"][Path(todo[i]).stem] = round((t2 - t0) * 1e3, 3)
+            st["grab_s"] += t1 - t0
             i += 1
     finally:
-        cap.release()
-    return written
+        if cap is not None:
+            cap.release()
+    with contextlib.suppress(OSError), open("/proc/self/status") as f:  # Linux: VmHWM, in kB
+        st["peak_rss_mb"] = next((int(ln.split()[1]) / 1024 for ln in f if ln.startswith("VmHWM:")), None)
+    return {**st, "decoded": i, "written": len(st["frames"]), "wall_s": clock() - t_start}
 
 
 def label_task(src: str, dst: str, expect_wh) -> str:
@@ -431,12 +449,30 @@ def main(conf: dict, recipe: Recipe, out: Path, overwrite: bool = False, *, exec
     seq_info, tasks_img, tasks_vid, tasks_mask, tasks_label = _plan_tasks(recipe, frames, conf, out)
     done = lambda i, r: checkpoint() if checkpoint else None  # noqa: E731
     executor.run_all(image_task, tasks_img, desc="frames", on_done=done)
-    executor.run_all(video_task, tasks_vid, desc="frames (videos)", on_done=done)
+    timings = executor.run_all(video_task, tasks_vid, desc="frames (videos)", on_done=done)
+    _record_timings(out, [s.name for s in recipe.sequences if s.images is None], timings)
     executor.run_all(mask_task, tasks_mask, desc="masks", on_done=done)
     if tasks_label:
         executor.run_all(label_task, tasks_label, desc="labels", on_done=done)
     atomic_write_json(index_path, {"size": list(recipe.frames.size), "sequences": seq_info, "frames": frames})
     return index_path
+
+
+def _record_timings(out: Path, names: list[str], timings: list[dict]) -> None:
+    """One log line per decoded video, and its figures in :data:`TIMINGS_FILE` (not an output):
+    ms per decoded frame (grab), per sampled frame (retrieve, undistort + resize, PNG write),
+    sampled frames/s, the task's peak memory and per sampled frame its decode ms."""
+    figs = []
+    for name, st in ((n, st) for n, st in zip(names, timings, strict=True) if st["written"]):
+        n, k, mb = st["decoded"], st["written"], st["peak_rss_mb"]
+        figs.append(f := {"sequence": name, "decoded": n, "sampled": k, "grab_ms_per_frame": round(st["grab_s"] * 1e3 / n, 3),
+                          **{f"{s}_ms_per_sample": round(st[f"{s}_s"] * 1e3 / k, 3) for s in ("retrieve", "process", "write")},
+                          "sampled_frames_per_s": round(k / st["wall_s"], 3),
+                          "peak_rss_mb": None if mb is None else round(mb, 1), "decode_ms": st["frames"]})  # fmt: skip
+        log.info(f"{name}: {k} of {n} video frames, decode {f['grab_ms_per_frame']:.1f} ms/frame, "
+                 f"{f['sampled_frames_per_s']:.2f} sampled frames/s, peak {f['peak_rss_mb']} MiB")
+    if figs:
+        atomic_write_json(out / TIMINGS_FILE, {"videos": figs})
 
 
 def read_frames_json(frames_dir: Path) -> dict:

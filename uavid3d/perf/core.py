@@ -20,7 +20,7 @@ __all__ = ["benchmark", "run", "median_ms", "median_cpu_ms", "PROVIDERS"]
 _BENCHMARKS: dict[str, Callable[..., dict]] = {}
 # Modules whose import registers the benchmarks, in the order `perf` runs and prints them.
 PROVIDERS: list[str] = ["uavid3d.perf.projector", "uavid3d.perf.scaling", "uavid3d.perf.loader",
-                        "uavid3d.perf.models"]
+                        "uavid3d.perf.models", "uavid3d.perf.video"]
 
 
 def benchmark(name: str):
