@@ -19,7 +19,7 @@ __all__ = ["gcp_bundle_adjustment"]
 
 
 def gcp_bundle_adjustment(rec, gcps: dict, *, min_gcps: int = 3, loss_scale_px: float = 1.0,
-                          max_iterations: int = 100) -> dict:
+                          max_iterations: int = 300) -> dict:
     """Adjust ``rec`` (world frame) in place with ``gcps`` ``{name: [(uv, image_id, xyz)]}`` as
     control points; returns a report (skipped with the reason where fewer than ``min_gcps``
     GCPs have two views)."""

@@ -39,6 +39,8 @@ def register(sub) -> None:
     g.add_argument("--size", default="384x768", help="frame size HxW (default 384x768, the demo's)")
     g.add_argument("--full", action="store_true", help="build and publish (default: up to georeg, whose poses "
                    "are the published ones)")  # fmt: skip
+    g.add_argument("--rerun-from", metavar="STAGE", help="rebuild from STAGE on in every case (e.g. georeg: new "
+                   "georeferencing on the same SfM)")  # fmt: skip
     g.set_defaults(func=_geometry)
     p.set_defaults(func=lambda a: p.print_help() or 2)
 
@@ -71,7 +73,7 @@ def _geometry(args) -> int:
         for frames in args.frames:
             for seed in args.seeds:
                 case = args.out / f"{preset}-s{seed}-f{frames}"
-                rows.append(geometry_case(case, preset, seed, frames, size, full=args.full))
+                rows.append(geometry_case(case, preset, seed, frames, size, full=args.full, rerun_from=args.rerun_from))
                 r = rows[-1]
                 print(f"{preset} seed {seed} frames {frames}: published {r['published']}, median "
                       f"{r['median_m']} m, max {r['max_m']} m", flush=True)  # fmt: skip

@@ -33,7 +33,10 @@ __all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FR
 DEMO_PRESETS = ("flat-urban", "hilly-mixed", "flat-shallow", "hilly-lake")
 QUICK_PRESETS = ("tiny",)
 DEMO_MODELS = ("da-like", "ssl-like")
-DEMO_METHODS = ("reference-lsq", "fixed", "camera-height", "tandepth", "tandepth-detrend", "tandepth-robust")
+# The paper's camera-height and tandepth (full-resolution CSF, seconds per frame) beside our
+# bounded 64x128 camera-height-fast (under 50 ms a frame on one core: docs/protocol.md 1.2).
+DEMO_METHODS = ("reference-lsq", "fixed", "camera-height", "camera-height-fast", "tandepth", "tandepth-detrend",
+                "tandepth-robust")
 CALIBRATION_PRESET = "flat-urban"
 # The demo's world: the presets' flights cut to 24 frames per sequence at 384x768 (the presets'
 # defaults, 30 frames at 512x1024, take ~12 min per preset here; `uavid3d synth` and

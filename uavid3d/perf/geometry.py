@@ -39,14 +39,16 @@ def camera_errors(build_root: Path, gt_scene: Path) -> dict:
         c = rec.images[i].projection_center() + shift - np.asarray(gt.meta.global_shift)
         errs.setdefault(f["sequence"], []).append(float(np.linalg.norm(c - camera_center(gt_by[f["frame_id"]].cam_from_world))))
     allv = [e for v in errs.values() for e in v]
-    return {"registered": len(allv), "frames": len(info["frames"]),
+    return {"registered": len(allv), "frames": len(info["frames"]), "errors_m": allv,
             "median_m": float(np.median(allv)) if allv else None, "max_m": float(np.max(allv)) if allv else None,
             "sequences": {s: {"median_m": float(np.median(v)), "max_m": float(np.max(v)), "frames": len(v)}
                           for s, v in sorted(errs.items())}}  # fmt: skip
 
 
-def geometry_case(out: Path, preset: str, seed: int, frames: int, size, *, full: bool = False) -> dict:
-    """One row of the table: synthesize, build each scene, measure."""
+def geometry_case(out: Path, preset: str, seed: int, frames: int, size, *, full: bool = False,
+                  rerun_from: str | None = None) -> dict:
+    """One row of the table: synthesize, build each scene (``rerun_from``: rebuild from that
+    stage on, e.g. to measure new georeferencing code on the same SfM), measure."""
     from ..builder.common import BuildError
     from ..builder.pipeline import QaRefused, run_build
     from ..builder.recipe import load_recipes
@@ -61,7 +63,7 @@ def geometry_case(out: Path, preset: str, seed: int, frames: int, size, *, full:
         recipe.frames.size = [int(size[0]), int(size[1])]
         sc = {"published": True, "failures": []}
         try:
-            run_build(recipe, out / "work", until=None if full else "georeg")
+            run_build(recipe, out / "work", until=None if full else "georeg", rerun_from=rerun_from)
         except QaRefused as e:
             sc.update(published=False, failures=e.lines)
         except BuildError as e:
@@ -70,10 +72,10 @@ def geometry_case(out: Path, preset: str, seed: int, frames: int, size, *, full:
         if (root / "georeg" / "georeg.json").exists():
             sc.update(camera_errors(root, raw / "gt" / recipe.scene))
         row["scenes"][recipe.scene] = sc
-    errs = [s for s in row["scenes"].values() if s.get("median_m") is not None]
+    errs = [e for s in row["scenes"].values() for e in s.pop("errors_m", [])]
     row["published"] = all(s["published"] for s in row["scenes"].values())
-    row["median_m"] = float(np.median([s["median_m"] for s in errs])) if errs else None
-    row["max_m"] = max((s["max_m"] for s in errs), default=None)
+    row["median_m"] = float(np.median(errs)) if errs else None  # over every frame of the build
+    row["max_m"] = float(np.max(errs)) if errs else None
     return row
 
 
@@ -82,6 +84,8 @@ def markdown_table(rows: list[dict]) -> str:
     lines = ["| preset | seed | frames/seq | scene | published | registered | median (m) | max (m) | gate |",
              "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
+        lines.append(f"| {r['preset']} | {r['seed']} | {r['frames']} | **all** | {'yes' if r['published'] else 'no'} | "
+                     f"| {_m(r['median_m'])} | {_m(r['max_m'])} | |")  # fmt: skip
         for name, s in r["scenes"].items():
             med = "-" if s.get("median_m") is None else f"{s['median_m']:.3f}"
             mx = "-" if s.get("max_m") is None else f"{s['max_m']:.3f}"
@@ -89,6 +93,12 @@ def markdown_table(rows: list[dict]) -> str:
                          f"| {s.get('registered', 0)}/{s.get('frames', '?')} | {med} | {mx} "
                          f"| {'; '.join(s['failures']) or 'passed'} |")  # fmt: skip
     ok = sum(r["published"] for r in rows)
+    good = sum(r["published"] and r["median_m"] is not None and r["median_m"] <= 0.1 and r["max_m"] <= 0.3 for r in rows)
     lines.append("")
-    lines.append(f"{ok} of {len(rows)} builds published every scene.")
+    lines.append(f"{ok} of {len(rows)} builds published every scene; {good} of {len(rows)} published with every camera "
+                 "within 0.3 m of the truth and the median within 0.1 m.")
     return "\n".join(lines) + "\n"
+
+
+def _m(v) -> str:
+    return "-" if v is None else f"{v:.3f}"
