@@ -206,3 +206,14 @@ def test_frames_csv_carries_each_frames_quality(tiny_reference, tiny_world):
     assert px and np.median(px) < 2.0
     dxy = [f.quality["flightlog_dxy_m"] for f in scene.frames]
     assert np.all(np.isfinite(dxy)) and max(dxy) < 10.0
+
+
+def test_refusal_crosses_process_boundaries():
+    """The demo builds presets in worker processes: the refusal must unpickle with its lines."""
+    import pickle
+
+    from uavid3d.builder.pipeline import QaRefused
+
+    e = pickle.loads(pickle.dumps(QaRefused("hilly-mixed-a", "georeg", ["seq1: SfM->LiDAR offset up to 0.41 m"])))
+    assert isinstance(e, QaRefused) and e.lines == ["seq1: SfM->LiDAR offset up to 0.41 m"]
+    assert "hilly-mixed-a: georeg failed the quality gate" in str(e)

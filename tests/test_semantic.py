@@ -50,7 +50,7 @@ def test_published_labels_are_the_worlds_labels(tiny_world, tiny_reference):
         assert got.dtype == np.uint8 and got.shape == (H, W)
         np.testing.assert_array_equal(got, want)
     header = (wd / "dataset" / "tiny-a" / "frames.csv").read_text().splitlines()[0]
-    assert header.endswith(",agl_m,semantic")
+    assert header.endswith(",semantic") and ",agl_m," in header  # the quality columns lie between
 
 
 def test_palette_round_trip_and_unknown_colours():

@@ -326,9 +326,12 @@ class QaRefused(BuildError):
     ``lines``: the failures, one per line."""
 
     def __init__(self, scene: str, stage: str, lines: list[str]):
-        self.lines = lines
+        self.scene, self.stage, self.lines = scene, stage, list(lines)
         super().__init__(f"{scene}: {stage} failed the quality gate (--accept-qa publishes it marked as such): "
                          + " | ".join(lines))  # fmt: skip
+
+    def __reduce__(self):  # crosses process pools (the demo's workers, Dask) intact
+        return (QaRefused, (self.scene, self.stage, self.lines))
 
 
 def _apply_gate(build: Build, stage: Stage, entry: dict) -> None:

@@ -87,7 +87,9 @@ def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size, fus
             recipe.dense.fusion_upsample = fusion_upsample
         _log(f"building {recipe.scene}")
         t0 = time.perf_counter()
-        res = run_build(recipe, out / "build" / recipe.scene)
+        # The demo shows every scene: one that misses its geometry bounds is published marked
+        # (scene.json geometry_qa, the build stages in report.html) instead of left out.
+        res = run_build(recipe, out / "build" / recipe.scene, accept_qa=True)
         timings[f"build {recipe.scene}"] = round(time.perf_counter() - t0, 1)
         datasets.append(str(res.dataset / res.scene))
         stages[res.scene] = res.stages
