@@ -370,8 +370,6 @@ class _Run:
         """Per-sequence residuals of the world-frame model; sequences out of bounds split off
         and re-aligned on their own; the GCP bundle adjustment; the final figures and the
         gate's verdict (``report["qa"]``; the runner refuses to publish a failed one)."""
-        from scipy.spatial import cKDTree
-
         g, q = self.recipe.georef, self._qa_inputs(ids)
         limits = {**QA_DEFAULTS, **{k: v for k, v in dataclasses.asdict(g.qa).items() if v is not None}}
         first, _ = georeg_qa.residuals(self.rec, q)
@@ -385,7 +383,6 @@ class _Run:
                                    loss_scale_px=self.conf["ba_loss_scale_px"])  # fmt: skip
         if ba["ran"]:
             self.say(f"GCP bundle adjustment: {ba['gcps']} GCPs, cameras moved {ba['camera_shift_median_m']:.3f} m (median)")
-        q.tree = q.tree if isinstance(q.tree, cKDTree) else cKDTree(q.lidar)
         per_seq, frames = georeg_qa.residuals(self.rec, q)
         failures = {k: v for k, v in georeg_qa.gate(per_seq, limits).items() if v}
         self.report["qa"] = {"thresholds": limits, "sequences": per_seq, "repairs": actions, "bundle_adjustment": ba,
