@@ -36,7 +36,6 @@ Outputs: ``model/`` (COLMAP binary in world coordinates), ``georeg.json``, ``inl
 
 from __future__ import annotations
 
-import dataclasses
 import io
 import json
 from pathlib import Path
@@ -52,7 +51,6 @@ from ..store import atomic_write_bytes, atomic_write_json
 from . import georeg_qa
 from .georeg_ba import gcp_bundle_adjustment
 from .georeg_init import flightlog_init, gcp_init
-from .georeg_qa import QA_DEFAULTS
 from .icp import (
     apply_sim3,
     lidar_normals,
@@ -371,7 +369,7 @@ class _Run:
         and re-aligned on their own; the GCP bundle adjustment; the final figures and the
         gate's verdict (``report["qa"]``; the runner refuses to publish a failed one)."""
         g, q = self.recipe.georef, self._qa_inputs(ids)
-        limits = {**QA_DEFAULTS, **{k: v for k, v in dataclasses.asdict(g.qa).items() if v is not None}}
+        limits = georeg_qa.qa_limits(g.qa)
         first, _ = georeg_qa.residuals(self.rec, q)
         actions = {}
         for seq, bad in georeg_qa.gate(first, limits).items():

@@ -14,7 +14,7 @@ from ..geo.flightlog import read_flight_log
 from ..geo.gcp import GcpFile
 from .icp import sim3_matrix, sim3_to_matrix
 
-__all__ = ["gcp_init", "gcp_observations", "flightlog_positions", "flightlog_init", "flightlog_similarity",
+__all__ = ["gcp_init", "gcp_observations", "triangulate_gcp", "flightlog_positions", "flightlog_init", "flightlog_similarity",
            "align_line"]
 
 # The flight-log Sim3 is kept only where it pins the roll about the flight line to ~3 deg (GPS
@@ -68,21 +68,29 @@ def gcp_observations(gcps: GcpFile, rec, frames_info, sfm_info) -> tuple[dict[st
     return obs, report
 
 
+def triangulate_gcp(uv, images) -> dict | None:
+    """A GCP from its pixel observations ``uv`` (N, 2) in registered ``images``: pycolmap's
+    robust triangulation (``xyz``, ``inliers``), or None."""
+    import pycolmap
+
+    topt = pycolmap.EstimateTriangulationOptions()
+    topt.ransac.max_error = np.radians(0.5)  # angular, ~4 px at 512x1024
+    topt.ransac.random_seed = 0
+    return pycolmap.estimate_triangulation(np.asarray(uv), [im.cam_from_world() for im in images],
+                                           [im.camera for im in images], topt)  # fmt: skip
+
+
 def gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, height_offset):
     import pycolmap
 
     obs, report = gcp_observations(gcps, rec, frames_info, sfm_info)
     names, src, tgt, per = [], [], [], []
-    topt = pycolmap.EstimateTriangulationOptions()
-    topt.ransac.max_error = np.radians(0.5)  # angular, ~4 px at 512x1024
-    topt.ransac.random_seed = 0
     for name in sorted(obs):
         o = obs[name]
         if len(o) < 2:
             per.append({"name": name, "views": len(o), "used": False, "why": "seen in fewer than 2 registered frames"})
             continue
-        res = pycolmap.estimate_triangulation(np.array([x[0] for x in o]), [x[1].cam_from_world() for x in o],
-                                              [x[2] for x in o], topt)  # fmt: skip
+        res = triangulate_gcp(np.array([x[0] for x in o]), [x[1] for x in o])
         if res is None:
             per.append({"name": name, "views": len(o), "used": False, "why": "triangulation failed"})
             continue

@@ -27,13 +27,14 @@ LiDAR. The gate (:func:`gate`) compares the final figures with the thresholds of
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from .icp import apply_sim3, robust_refine, sim3_from_matrix, sim3_to_matrix
 
-__all__ = ["QA_DEFAULTS", "QaInputs", "residuals", "gate", "split_and_realign", "frame_quality"]
+__all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "gate", "split_and_realign", "frame_quality"]
 
 # Bounds of a publishable geometry (recipe: georef.qa). The flight-log bound is loose on
 # purpose: GPS is metres off frame to frame (white noise plus a wandering bias), while a
@@ -66,16 +67,12 @@ def _point_to_plane(q: QaInputs, xyz: np.ndarray) -> np.ndarray:
 
 
 def _triangulate(views) -> np.ndarray | None:
-    """A GCP from its (uv, image) observations: pycolmap's robust triangulation."""
-    import pycolmap
+    """A GCP from its (uv, image) observations (the initial alignment's triangulation)."""
+    from .georeg_init import triangulate_gcp
 
     if len(views) < 2:
         return None
-    opt = pycolmap.EstimateTriangulationOptions()
-    opt.ransac.max_error = np.radians(0.5)
-    opt.ransac.random_seed = 0
-    res = pycolmap.estimate_triangulation(np.array([uv for uv, _ in views]), [im.cam_from_world() for _, im in views],
-                                          [im.camera for _, im in views], opt)  # fmt: skip
+    res = triangulate_gcp(np.array([uv for uv, _ in views]), [im for _, im in views])
     return None if res is None else np.asarray(res["xyz"]).ravel()
 
 
@@ -144,9 +141,16 @@ def _sequence_figures(q, names, frames, d, seen, images, gcp) -> dict:
     return out
 
 
-def gate(per_seq: dict, thresholds: dict) -> dict[str, list[str]]:
-    """The failed bounds of each sequence (empty: publishable)."""
-    t = {**QA_DEFAULTS, **{k: v for k, v in (thresholds or {}).items() if v is not None}}
+def qa_limits(spec) -> dict:
+    """The gate's bounds: the recipe's ``georef.qa`` (a GeoQaSpec or a dict) over the defaults."""
+    given = dataclasses.asdict(spec) if dataclasses.is_dataclass(spec) else dict(spec or {})
+    return {**QA_DEFAULTS, **{k: v for k, v in given.items() if v is not None}}
+
+
+def gate(per_seq: dict, thresholds) -> dict[str, list[str]]:
+    """The failed bounds of each sequence (empty: publishable); ``thresholds`` as
+    :func:`qa_limits` takes them."""
+    t = qa_limits(thresholds)
     out = {}
     for seq, s in per_seq.items():
         bad = []
@@ -225,9 +229,9 @@ def _anchors(rec, seq, q, mine) -> tuple[np.ndarray, np.ndarray, str]:
             tgt.append(views[0][2])
     if len(src) >= 3:
         return np.array(src), np.array(tgt), "GCPs"
-    names = [rec.images[i].name for i in sorted(mine) if rec.images[i].name in q.flightlog]
-    src = [rec.images[rec.find_image_with_name(n).image_id].projection_center() for n in names]
-    return np.array(src).reshape(-1, 3), np.array([q.flightlog[n] for n in names]).reshape(-1, 3), "flight-log positions"
+    ims = [rec.images[i] for i in sorted(mine) if rec.images[i].name in q.flightlog]
+    src = np.array([im.projection_center() for im in ims]).reshape(-1, 3)
+    return src, np.array([q.flightlog[im.name] for im in ims]).reshape(-1, 3), "flight-log positions"
 
 
 def apply_to_images(rec, image_ids, point_ids, C: np.ndarray) -> None:
