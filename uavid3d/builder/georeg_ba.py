@@ -19,7 +19,7 @@ __all__ = ["gcp_bundle_adjustment"]
 
 
 def gcp_bundle_adjustment(rec, gcps: dict, *, min_gcps: int = 3, loss_scale_px: float = 1.0,
-                          max_iterations: int = 300) -> dict:
+                          max_iterations: int = 300, function_tolerance: float = 1e-6) -> dict:
     """Adjust ``rec`` (world frame) in place with ``gcps`` ``{name: [(uv, image_id, xyz)]}`` as
     control points; returns a report (skipped with the reason where fewer than ``min_gcps``
     GCPs have two views)."""
@@ -51,6 +51,9 @@ def gcp_bundle_adjustment(rec, gcps: dict, *, min_gcps: int = 3, loss_scale_px: 
     opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
     opts.ceres.loss_function_scale = float(loss_scale_px)
     opts.ceres.solver_options.max_num_iterations = int(max_iterations)
+    # Ceres' own default; COLMAP's 0 ran every adjustment to max_iterations (34 s on a 48-frame
+    # scene vs 8 s, camera centres equal within 0.1 mm on four scenes).
+    opts.ceres.solver_options.function_tolerance = float(function_tolerance)
     opts.ceres.solver_options.num_threads = 1  # bitwise repeatable
     opts.print_summary = False
     before = _centres(work)
