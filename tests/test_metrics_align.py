@@ -131,3 +131,24 @@ def test_robust_fit_ignores_outliers(loss):
     s, t = robust_scale_shift(x, y, loss=loss)
     assert abs(s - 0.8) < 0.02 < abs(s_ls - 0.8)
     assert t == pytest.approx(0.002, abs=3e-4)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), dtype=st.sampled_from([np.float32, np.float64]),
+       lo=st.floats(0.5, 40.0), span=st.floats(0.1, 120.0))  # fmt: skip
+def test_frame_scorer_equals_compute_metrics_on_the_clamped_frame(seed, dtype, lo, span):
+    """The evaluation scores a frame's methods with one FrameScorer: the same figures, to the
+    bit, as compute_metrics on the whole clamped frame (bounds not representable in float32
+    included: the clamp happens in the prediction's own dtype either way)."""
+    from uavid3d.metrics import FrameScorer
+
+    rng = np.random.default_rng(seed)
+    hi = lo + span
+    gt = rng.uniform(0, hi * 1.3, (24, 40))
+    gt[rng.random(gt.shape) < 0.2] = 0  # no label
+    gt[0, 0] = (lo + hi) / 2  # at least one valid pixel
+    scorer = FrameScorer(gt, min_depth=lo, max_depth=hi)
+    for _ in range(3):
+        pred = (gt * rng.uniform(0.5, 1.6) + rng.normal(0, 2, gt.shape)).astype(dtype)
+        want = compute_metrics(np.clip(pred, lo, hi), gt, min_depth=lo, max_depth=hi)
+        assert scorer(pred, clip=(lo, hi)) == want

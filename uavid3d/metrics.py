@@ -21,7 +21,7 @@ from collections.abc import Iterable, Mapping
 
 import numpy as np
 
-__all__ = ["METRIC_KEYS", "LOWER_IS_BETTER", "compute_metrics", "aggregate", "valid_mask",
+__all__ = ["METRIC_KEYS", "LOWER_IS_BETTER", "compute_metrics", "FrameScorer", "aggregate", "valid_mask",
            "resize_prediction"]  # fmt: skip
 
 METRIC_KEYS = (
@@ -71,19 +71,44 @@ def compute_metrics(pred, gt, *, min_depth: float, max_depth: float, mask=None) 
     prediction at a valid pixel is not a finite positive depth (clamp predictions first, as
     the benchmark protocol does).
     """
-    p = np.asarray(pred, dtype=np.float64)
-    g = np.asarray(gt, dtype=np.float64)
+    p, g = np.asarray(pred), np.asarray(gt)
     if p.shape != g.shape:
         raise ValueError(f"prediction shape {p.shape} does not match GT shape {g.shape}")
-    if not (0 <= min_depth < max_depth):
-        raise ValueError(f"need 0 <= min_depth < max_depth, got {min_depth}, {max_depth}")
-    m = valid_mask(g, min_depth=min_depth, max_depth=max_depth, mask=mask)
-    n = int(np.count_nonzero(m))
-    if n == 0:
-        raise ValueError(
-            f"no valid GT pixel in [{min_depth}, {max_depth}] m: the frame cannot be scored"
-        )
-    p, g = p[m], g[m]
+    return FrameScorer(g, min_depth=min_depth, max_depth=max_depth, mask=mask)(p)
+
+
+class FrameScorer:
+    """:func:`compute_metrics` of one GT frame for many predictions: the valid pixels and their
+    GT values are found once (the evaluation scores every frame with every method; the mask and
+    the float64 copies of whole frames were half the cost of a score). Same arithmetic on the
+    same values as :func:`compute_metrics`, so the same figures to the bit."""
+
+    def __init__(self, gt, *, min_depth: float, max_depth: float, mask=None):
+        g = np.asarray(gt, dtype=np.float64)
+        if not (0 <= min_depth < max_depth):
+            raise ValueError(f"need 0 <= min_depth < max_depth, got {min_depth}, {max_depth}")
+        self.shape = g.shape
+        self.mask = valid_mask(g, min_depth=min_depth, max_depth=max_depth, mask=mask)
+        self.n = int(np.count_nonzero(self.mask))
+        if self.n == 0:
+            raise ValueError(
+                f"no valid GT pixel in [{min_depth}, {max_depth}] m: the frame cannot be scored"
+            )
+        self.g = g[self.mask]
+
+    def __call__(self, pred, *, clip: tuple[float, float] | None = None) -> dict:
+        """Metrics of ``pred`` (``clip``: clamped to (lo, hi) first, in its own dtype, as
+        ``np.clip`` of the whole frame would)."""
+        p = np.asarray(pred)
+        if p.shape != self.shape:
+            raise ValueError(f"prediction shape {p.shape} does not match GT shape {self.shape}")
+        p = p[self.mask]
+        if clip is not None:
+            p = np.clip(p, clip[0], clip[1])
+        return _metrics(p.astype(np.float64, copy=False), self.g, self.n)
+
+
+def _metrics(p: np.ndarray, g: np.ndarray, n: int) -> dict:
     if not (np.all(np.isfinite(p)) and np.all(p > 0)):
         raise ValueError("prediction has non-finite or non-positive depth at valid GT pixels")
     diff = p - g

@@ -258,14 +258,29 @@ def _score_frame(run: _Run, item: FrameItem, built, *, kind: str, agl_source: st
                   gt_depth=item.gt, tiles=FrameTiles(tiles) if tiles is not None else None, frame_id=rec.frame_id,
                   sequence=rec.sequence, index=rec.index, kind=kind, views=sc,
                   semantic=sc.load_semantic(rec.frame_id))  # fmt: skip
+    score = _lazy_scorer(item.gt, lo, hi)
     for label, m in built:
-        row = _score_method(run, label, m, item, frame)
+        row = _score_method(run, label, m, item, frame, score)
         run.rows.append(row)
         run.per.setdefault(sc.scene_id, {}).setdefault(label, []).append(row)
 
 
-def _score_method(run: _Run, label: str, m, item: FrameItem, frame) -> dict:
-    from ..metrics import compute_metrics
+def _lazy_scorer(gt, lo: float, hi: float):
+    """``score(depth)``: the metrics of ``depth`` clamped to [lo, hi]; the frame's valid GT
+    pixels are found at the first call (a frame no method scales is never scored)."""
+    from ..metrics import FrameScorer
+
+    cell: list = []
+
+    def score(depth) -> dict:
+        if not cell:
+            cell.append(FrameScorer(gt, min_depth=lo, max_depth=hi))
+        return cell[0](depth, clip=(lo, hi))
+
+    return score
+
+
+def _score_method(run: _Run, label: str, m, item: FrameItem, frame, score) -> dict:
     from ..store import atomic_write_bytes
 
     sid, rec = item.scene.scene_id, item.record
@@ -277,11 +292,11 @@ def _score_method(run: _Run, label: str, m, item: FrameItem, frame) -> dict:
            "scale": res.scale, "shift": res.shift, "n_anchors": res.n_anchors,
            "fallback": res.fallback or "", "reason": res.reason, "ms": round(dt, 2)}  # fmt: skip
     if res.ok:
-        depth = np.clip(res.depth, lo, hi)
-        row.update(compute_metrics(depth, item.gt, min_depth=lo, max_depth=hi))
+        row.update(score(res.depth))
         k = (sid, label)
         if run.maps_done.get(k, 0) < run.error_maps:
             run.maps_done[k] = run.maps_done.get(k, 0) + 1
+            depth = np.clip(res.depth, lo, hi)
             ok, buf = cv2.imencode(".png", _error_map(depth, item.gt, lo, hi))
             name = f"{rec.frame_id}__{label.replace(':', '_').replace('/', '_')}.png"
             if run.out is None:
