@@ -79,26 +79,32 @@ def compute_metrics(pred, gt, *, min_depth: float, max_depth: float, mask=None) 
 
 class FrameScorer:
     """:func:`compute_metrics` of one GT frame for many predictions: the valid pixels and their
-    GT values are found once (the evaluation scores every frame with every method; the mask and
-    the float64 copies of whole frames were half the cost of a score). Same arithmetic on the
-    same values as :func:`compute_metrics`, so the same figures to the bit."""
+    GT values are found once, at the first score (the evaluation scores every frame with every
+    method; the mask and the float64 copies of whole frames were half the cost of a score, and
+    a frame no method scales is never scored). Same arithmetic on the same values as
+    :func:`compute_metrics`, so the same figures to the bit."""
 
     def __init__(self, gt, *, min_depth: float, max_depth: float, mask=None):
-        g = np.asarray(gt, dtype=np.float64)
         if not (0 <= min_depth < max_depth):
             raise ValueError(f"need 0 <= min_depth < max_depth, got {min_depth}, {max_depth}")
+        self._args = (gt, min_depth, max_depth, mask)
+        self.g = None
+
+    def _prepare(self) -> None:
+        gt, lo, hi, mask = self._args
+        g = np.asarray(gt, dtype=np.float64)
         self.shape = g.shape
-        self.mask = valid_mask(g, min_depth=min_depth, max_depth=max_depth, mask=mask)
+        self.mask = valid_mask(g, min_depth=lo, max_depth=hi, mask=mask)
         self.n = int(np.count_nonzero(self.mask))
         if self.n == 0:
-            raise ValueError(
-                f"no valid GT pixel in [{min_depth}, {max_depth}] m: the frame cannot be scored"
-            )
+            raise ValueError(f"no valid GT pixel in [{lo}, {hi}] m: the frame cannot be scored")
         self.g = g[self.mask]
 
     def __call__(self, pred, *, clip: tuple[float, float] | None = None) -> dict:
         """Metrics of ``pred`` (``clip``: clamped to (lo, hi) first, in its own dtype, as
         ``np.clip`` of the whole frame would)."""
+        if self.g is None:
+            self._prepare()
         p = np.asarray(pred)
         if p.shape != self.shape:
             raise ValueError(f"prediction shape {p.shape} does not match GT shape {self.shape}")

@@ -244,6 +244,7 @@ def _start_scene(run: _Run, sc, built, *, need_tiles: bool, gdem_cache, progress
 
 def _score_frame(run: _Run, item: FrameItem, built, *, kind: str, agl_source: str) -> None:
     """Every method on one frame: a per-frame row each, and its first error maps."""
+    from ..metrics import FrameScorer
     from ..scaling import Frame
     from .evaluate_workers import FrameTiles
 
@@ -258,26 +259,11 @@ def _score_frame(run: _Run, item: FrameItem, built, *, kind: str, agl_source: st
                   gt_depth=item.gt, tiles=FrameTiles(tiles) if tiles is not None else None, frame_id=rec.frame_id,
                   sequence=rec.sequence, index=rec.index, kind=kind, views=sc,
                   semantic=sc.load_semantic(rec.frame_id))  # fmt: skip
-    score = _lazy_scorer(item.gt, lo, hi)
+    score = FrameScorer(item.gt, min_depth=lo, max_depth=hi)  # valid pixels found once per frame
     for label, m in built:
         row = _score_method(run, label, m, item, frame, score)
         run.rows.append(row)
         run.per.setdefault(sc.scene_id, {}).setdefault(label, []).append(row)
-
-
-def _lazy_scorer(gt, lo: float, hi: float):
-    """``score(depth)``: the metrics of ``depth`` clamped to [lo, hi]; the frame's valid GT
-    pixels are found at the first call (a frame no method scales is never scored)."""
-    from ..metrics import FrameScorer
-
-    cell: list = []
-
-    def score(depth) -> dict:
-        if not cell:
-            cell.append(FrameScorer(gt, min_depth=lo, max_depth=hi))
-        return cell[0](depth, clip=(lo, hi))
-
-    return score
 
 
 def _score_method(run: _Run, label: str, m, item: FrameItem, frame, score) -> dict:
@@ -292,7 +278,7 @@ def _score_method(run: _Run, label: str, m, item: FrameItem, frame, score) -> di
            "scale": res.scale, "shift": res.shift, "n_anchors": res.n_anchors,
            "fallback": res.fallback or "", "reason": res.reason, "ms": round(dt, 2)}  # fmt: skip
     if res.ok:
-        row.update(score(res.depth))
+        row.update(score(res.depth, clip=(lo, hi)))
         k = (sid, label)
         if run.maps_done.get(k, 0) < run.error_maps:
             run.maps_done[k] = run.maps_done.get(k, 0) + 1
