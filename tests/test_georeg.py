@@ -67,6 +67,26 @@ def test_scaled_icp_recovers_a_known_similarity():
     assert [lv["voxel_m"] for lv in levels] == [8.0, 4.0, 2.0, 1.0, 0.5, 0.25]
 
 
+def test_scaled_icp_stops_where_the_scale_collapses():
+    """A cloud whose only correspondences are one tiny cluster: the best similarity onto it has
+    scale ~0 (what flat, low-structure ground did to the scale level by level). The collapsed
+    level is rejected and the estimate before it returned, instead of a NaN similarity that
+    broke the build (numpy's SVD did not converge)."""
+    rng = np.random.default_rng(1)
+    model = urban_surface(rng, 5_000, size=40.0)
+    cluster = rng.normal(0, 1e-6, (200, 3)) + [3.0, -2.0, 1.0]
+    init = sim3_matrix(2.0, rot([0, 0, 1], 30.0), np.array([1.0, 2.0, 3.0]))
+    M, levels = scaled_icp(model, cluster, init, voxels=[8.0, 4.0], max_corr_factor=100)
+    assert "collapsed" in levels[-1]["rejected"] and len(levels) == 1
+    np.testing.assert_array_equal(M, init)
+    assert sim3_from_matrix(M)[0] == pytest.approx(2.0)
+    mirror = np.diag([1.0, 1.0, -1.0, 1.0])
+    with pytest.raises(ValueError, match="not a similarity"):
+        sim3_from_matrix(mirror)
+    with pytest.raises(ValueError, match="not a similarity"):
+        sim3_from_matrix(np.diag([0.0, 0.0, 0.0, 1.0]))
+
+
 def test_robust_refinement_with_gcps_fixes_what_flat_ground_leaves_loose():
     """Flat ground pins height and tilt, not the horizontal position: a LiDAR-only refinement
     from a start 0.5 m off sideways stays off; the GCPs bring it back."""

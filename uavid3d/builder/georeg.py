@@ -268,9 +268,13 @@ class _Run:
         conf, say = self.conf, self.say
         kw = {"voxels": conf["icp_voxels"], "max_corr_factor": conf["icp_max_corr_factor"],
               "iterations": conf["icp_iterations"]}  # fmt: skip
-        T, levels = scaled_icp(src, tgt, M, **kw,
-                               progress=lambda lv: say(f"ICP {lv['voxel_m']:g} m: fitness {lv['fitness']:.3f} "
-                                                       f"rmse {lv['inlier_rmse_m']:.3f} scale {lv['scale']:.5f}"))  # fmt: skip
+
+        def show(lv):
+            say(f"ICP {lv['voxel_m']:g} m: rejected: {lv['rejected']}" if "rejected" in lv else
+                f"ICP {lv['voxel_m']:g} m: fitness {lv['fitness']:.3f} rmse {lv['inlier_rmse_m']:.3f} "
+                f"scale {lv['scale']:.5f}")  # fmt: skip
+
+        T, levels = scaled_icp(src, tgt, M, **kw, progress=show)
         s_icp, s0 = sim3_from_matrix(T)[0], self.report["init"]["scale"]
         self.icp_scale_change = None
         if abs(s_icp / s0 - 1) > conf["icp_max_scale_change"]:

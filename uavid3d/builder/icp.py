@@ -17,9 +17,13 @@ def sim3_matrix(scale: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
 
 
 def sim3_from_matrix(M: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """(scale, R, t) of a 4x4 similarity (the scale is the cube root of det)."""
+    """(scale, R, t) of a 4x4 similarity (the scale is the cube root of det). A linear part
+    with det <= 0 (a collapsed or mirrored estimate) is no similarity: ValueError."""
     A = np.asarray(M)[:3, :3]
-    s = float(np.cbrt(np.linalg.det(A)))
+    det = float(np.linalg.det(A))
+    if not det > 0:  # also catches NaN
+        raise ValueError(f"not a similarity: the determinant of the linear part is {det:g}")
+    s = float(np.cbrt(det))
     U, _, Vt = np.linalg.svd(A / s)
     R = U @ Vt
     return s, R, np.asarray(M)[:3, 3].copy()
@@ -60,10 +64,17 @@ def statistical_outlier_removal(pts: np.ndarray, neighbors: int = 20, std_ratio:
 
 
 def scaled_icp(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, *, voxels, max_corr_factor=2.5,
-               iterations=40, progress=None, with_scaling: bool = True) -> tuple[np.ndarray, list[dict]]:  # fmt: skip
+               iterations=40, progress=None, with_scaling: bool = True,
+               min_scale_ratio: float = 0.05) -> tuple[np.ndarray, list[dict]]:  # fmt: skip
     """Coarse-to-fine scaled ICP (open3d point-to-point with scaling) of ``src`` onto ``tgt`` from
     ``init`` (4x4 similarity). Returns the similarity and one report per level (voxel, max
-    correspondence distance, fitness, inlier RMSE, scale)."""
+    correspondence distance, fitness, inlier RMSE, scale).
+
+    A level whose estimate collapses (scale at most ``min_scale_ratio`` times the level's start,
+    or det <= 0) is rejected and ends the coarse-to-fine run with the estimate before it: with
+    scaling free, point-to-point ICP can shrink a cloud onto a small part of the target, which
+    a flat, low-structure scene allows (seen on the synthetic flat-shallow scene: 4.0 -> 1.7
+    -> 0.78 -> 0.22 -> 0 over four levels); the caller's scale check then decides."""
     import open3d as o3d
 
     reg = o3d.pipelines.registration
@@ -81,7 +92,16 @@ def scaled_icp(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, *, voxels, ma
         if res.fitness > 0:  # no correspondence at all leaves the estimate where it was
             # open3d sums with TBB in a thread-dependent order: the last bits differ between
             # runs. Rounding far below any physical meaning keeps builds byte-identical.
-            T = np.round(np.asarray(res.transformation), 9)
+            new = np.round(np.asarray(res.transformation), 9)
+            det, det0 = np.linalg.det(new[:3, :3]), np.linalg.det(T[:3, :3])
+            if not det > min_scale_ratio**3 * det0:
+                levels.append({"voxel_m": v, "max_corr_m": dist, "fitness": round(float(res.fitness), 9),
+                               "rejected": f"the estimate collapsed (det {det:.3g} from {det0:.3g}); "
+                                           "coarse-to-fine stopped at the level before"})  # fmt: skip
+                if progress:
+                    progress(levels[-1])
+                break
+            T = new
         levels.append({"voxel_m": v, "max_corr_m": dist, "fitness": round(float(res.fitness), 9),
                        "inlier_rmse_m": round(float(res.inlier_rmse), 9), "scale": sim3_from_matrix(T)[0],
                        "kind": ("scaled" if with_scaling else "rigid") + " point-to-point (open3d)"})  # fmt: skip
