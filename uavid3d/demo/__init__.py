@@ -19,6 +19,8 @@ interrupted demo resumes. The HTML report: :mod:`.report`.
 
 from __future__ import annotations
 
+import heapq
+import itertools
 import logging
 import shlex
 import time
@@ -33,9 +35,12 @@ __all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FR
 DEMO_PRESETS = ("flat-urban", "hilly-mixed", "flat-shallow", "hilly-lake")
 QUICK_PRESETS = ("tiny",)
 DEMO_MODELS = ("da-like", "ssl-like")
-# The paper's camera-height and tandepth (full-resolution CSF, seconds per frame) beside our
-# bounded 64x128 camera-height-fast (under 50 ms a frame on one core: docs/protocol.md 1.2).
-DEMO_METHODS = ("reference-lsq", "fixed", "camera-height", "camera-height-fast", "tandepth", "tandepth-detrend",
+# The online methods at their frame-rate configurations (bounded 64x128 CSF, under 50 ms a frame
+# on one core: docs/protocol.md 1.2). The paper's camera-height and tandepth run CSF on the
+# full-resolution prediction (0.3-10 s a frame, one cached CSF shared by both: ~95 % of the
+# evaluation time when they were here); they are reported separately, in the report's Table I
+# (`uavid3d reproduce` on the built scenes).
+DEMO_METHODS = ("reference-lsq", "fixed", "camera-height-fast", "tandepth-fast", "tandepth-detrend",
                 "tandepth-robust")
 CALIBRATION_PRESET = "flat-urban"
 # The demo's world: the presets' flights cut to 24 frames per sequence at 384x768 (the presets'
@@ -66,9 +71,9 @@ def _log(msg: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size, fusion_upsample=None) -> dict:
-    """One preset: synthesize it (unless done) and build its scenes; runs in a worker process."""
-    from ..builder.pipeline import run_build
+def _synth(p: str, out: Path, seed: int, frames: int | None, size) -> dict:
+    """Synthesize one preset (unless done); returns its recipe's scenes, each with its number of
+    sequences (the scheduler starts the larger builds first). Runs in a worker process."""
     from ..builder.recipe import load_recipes
     from ..synth import generate
 
@@ -79,21 +84,27 @@ def _synth_and_build(p: str, out: Path, seed: int, frames: int | None, size, fus
         t0 = time.perf_counter()
         generate(p, raw, seed=seed, frames=frames, size=size, progress=False)
         timings[f"synth {p}"] = round(time.perf_counter() - t0, 1)
-    datasets, stages = [], {}
-    for recipe in load_recipes(recipes_dir() / f"{p}.yaml", inputs=raw):
-        if size is not None:
-            recipe.frames.size = [int(size[0]), int(size[1])]  # the camera spec rescales with it
-        if fusion_upsample is not None:
-            recipe.dense.fusion_upsample = fusion_upsample
-        _log(f"building {recipe.scene}")
-        t0 = time.perf_counter()
-        # The demo shows every scene: one that misses its geometry bounds is published marked
-        # (scene.json geometry_qa, the build stages in report.html) instead of left out.
-        res = run_build(recipe, out / "build" / recipe.scene, accept_qa=True)
-        timings[f"build {recipe.scene}"] = round(time.perf_counter() - t0, 1)
-        datasets.append(str(res.dataset / res.scene))
-        stages[res.scene] = res.stages
-    return {"preset": p, "datasets": datasets, "stages": stages, "timings": timings}
+    scenes = [(r.scene, len(r.sequences)) for r in load_recipes(recipes_dir() / f"{p}.yaml", inputs=raw)]
+    return {"preset": p, "scenes": scenes, "timings": timings}
+
+
+def _build_scene(p: str, scene: str, out: Path, size, fusion_upsample=None) -> dict:
+    """Build one scene of preset ``p`` from its raw inputs; runs in a worker process."""
+    from ..builder.pipeline import run_build
+    from ..builder.recipe import load_recipes
+
+    (recipe,) = [r for r in load_recipes(recipes_dir() / f"{p}.yaml", inputs=out / "raw" / p) if r.scene == scene]
+    if size is not None:
+        recipe.frames.size = [int(size[0]), int(size[1])]  # the camera spec rescales with it
+    if fusion_upsample is not None:
+        recipe.dense.fusion_upsample = fusion_upsample
+    _log(f"building {scene}")
+    t0 = time.perf_counter()
+    # The demo shows every scene: one that misses its geometry bounds is published marked
+    # (scene.json geometry_qa, the build stages in report.html) instead of left out.
+    res = run_build(recipe, out / "build" / scene, accept_qa=True)
+    return {"preset": p, "scene": scene, "dataset": str(res.dataset / res.scene), "stages": res.stages,
+            "timings": {f"build {scene}": round(time.perf_counter() - t0, 1)}}  # fmt: skip
 
 
 def _evaluate_scene(scene_dir: str, raw: str, out: str, calibrations: dict[str, str]) -> dict:
@@ -131,8 +142,8 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
 
     The presets are synthesized at ``size`` with ``frames`` per sequence (defaults
     :data:`DEMO_SIZE` and :data:`DEMO_FRAMES`, so that the whole demo fits in 15 minutes on two
-    cores; ``--quick``: the tiny preset at its own size) and built, then evaluated, with one
-    worker process per preset or scene (``workers``, default the number of cores)."""
+    cores; ``--quick``: the tiny preset at its own size), built and evaluated as tasks on one
+    pool of ``workers`` processes (default the number of cores; :class:`_Run`)."""
     import os
 
     out = Path(out).resolve()
@@ -144,13 +155,14 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
     raw = {p: out / "raw" / p for p in presets}
-    # 1-2. the synthetic world and the builder (from the raw inputs only), a preset per worker
+    # 1-3. the synthetic world, the builder (from the raw inputs only), the calibration of fixed
+    # (on flat-urban like the paper's Germany val) and the evaluation, as tasks on one pool
     fu = None if quick else DEMO_FUSION_UPSAMPLE
-    datasets, build_info = _synth_and_build_all(presets, out, seed, frames, size, fu, n_workers,
-                                                timings)  # fmt: skip
-    # 3. calibration (fixed scaling, on flat-urban like the paper's Germany val) and evaluation
-    cals = _calibrate(presets, out, raw, datasets)
-    results = _evaluate_all(presets, out, raw, datasets, cals, n_workers, timings)
+    run = _Run(presets, out, seed, frames, size, fu, raw)
+    run.run(n_workers)
+    timings.update(run.timings)
+    timings["synth + build + evaluate (one pool)"] = round(time.perf_counter() - t_start, 1)
+    datasets, build_info, results = run.datasets(), run.build_info, run.results
     # 4. leaderboard and report
     _leaderboard(out / "leaderboard", results, quick, seed, presets, frames, size)
     timings["total"] = round(time.perf_counter() - t_start, 1)
@@ -162,55 +174,88 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     return report
 
 
-def _synth_and_build_all(presets, out: Path, seed: int, frames, size, fusion_upsample,
-                         n_workers: int, timings: dict) -> tuple[dict[str, list[Path]], dict]:  # fmt: skip
-    """Every preset through :func:`_synth_and_build`, one worker each; returns the built scene
-    folders per preset and the build stages per scene."""
-    datasets: dict[str, list[Path]] = {}
-    build_info: dict[str, dict] = {}
-    t0 = time.perf_counter()
-    with _pool(min(n_workers, len(presets))) as pool:
-        futs = [pool.submit(_synth_and_build, p, out, seed, frames, size, fusion_upsample)
-                for p in presets]  # fmt: skip
-        for f in futs:
-            r = f.result()
-            datasets[r["preset"]] = [Path(d) for d in r["datasets"]]
-            build_info.update(r["stages"])
-            timings.update(r["timings"])
-    timings["synth + build (parallel)"] = round(time.perf_counter() - t0, 1)
-    return datasets, build_info
+class _Run:
+    """The demo's synthesis, builds and evaluations as tasks on one pool of ``n_workers``
+    processes: a free worker takes the most urgent ready task (syntheses, which unlock builds;
+    then builds, scenes of more sequences first; then evaluations, once ``fixed`` is
+    calibrated), so no core idles while work is left (with a preset per worker, one long
+    scene left the other core idle for minutes). Results do not depend on the order."""
+
+    def __init__(self, presets, out: Path, seed: int, frames, size, fusion_upsample, raw: dict):
+        self.presets, self.out, self.raw = presets, out, raw
+        self.cal_preset = CALIBRATION_PRESET if CALIBRATION_PRESET in presets else presets[0]
+        self.ready: list = []
+        self._seq = itertools.count()  # ties keep the order of pushing
+        self.order: dict[str, list[str]] = {}
+        self.built: dict[str, Path] = {}
+        self.build_info: dict[str, dict] = {}
+        self.results: dict[str, dict[str, Path]] = {m: {} for m in DEMO_MODELS}
+        self.cals: dict[str, str] | None = None
+        self.timings: dict[str, float] = {}
+        self.build_args = (out, size, fusion_upsample)
+        for i, p in enumerate(presets):
+            self._push((0, 0, i), _synth, p, out, seed, frames, size)
+
+    def _push(self, prio, fn, *args) -> None:
+        heapq.heappush(self.ready, (prio, next(self._seq), fn, args))
+
+    def run(self, n_workers: int) -> None:
+        from concurrent.futures import FIRST_COMPLETED, wait
+
+        running: dict = {}
+        with _pool(n_workers) as pool:
+            while self.ready or running:
+                while self.ready and len(running) < n_workers:
+                    _, _, fn, args = heapq.heappop(self.ready)
+                    running[pool.submit(fn, *args)] = fn
+                done, _ = wait(running, return_when=FIRST_COMPLETED)
+                for f in done:
+                    running.pop(f)
+                    self._done(f.result())
+
+    def _done(self, r: dict) -> None:
+        self.timings.update(r["timings"])
+        if "scenes" in r:  # a synthesis: its scenes are ready to build
+            self.order[r["preset"]] = [s for s, _ in r["scenes"]]
+            for s, n_seq in r["scenes"]:
+                self._push((1, -n_seq, 0), _build_scene, r["preset"], s, *self.build_args)
+        elif "dataset" in r:  # a build: evaluate it once fixed is calibrated
+            self.built[r["scene"]] = Path(r["dataset"])
+            self.build_info[r["scene"]] = r["stages"]
+            if self.cals is None and r["scene"] == self.order[self.cal_preset][0]:
+                self.cals = _calibrate(self.cal_preset, self.out, self.raw, self.built[r["scene"]])
+                for s in self.built:
+                    self._push_eval(s)
+            elif self.cals is not None:
+                self._push_eval(r["scene"])
+        else:  # an evaluation
+            for model, d in r["dirs"].items():
+                self.results[model][r["scene"]] = Path(d)
+
+    def _push_eval(self, scene: str) -> None:
+        p = next(p for p, scenes in self.order.items() if scene in scenes)
+        self._push((2, 0, 0), _evaluate_scene, str(self.built[scene]), str(self.raw[p]), str(self.out),
+                   self.cals)  # fmt: skip
+
+    def datasets(self) -> dict[str, list[Path]]:
+        """The built scene folders per preset, in the recipes' order."""
+        return {p: [self.built[s] for s in self.order[p]] for p in self.presets}
 
 
-def _calibrate(presets, out: Path, raw: dict, datasets: dict) -> dict[str, str]:
-    """Fixed scaling of each model, calibrated on :data:`CALIBRATION_PRESET` (or the first
-    preset) unless its calibration file exists; returns the files per model."""
+def _calibrate(cal_preset: str, out: Path, raw: dict, scene_dir: Path) -> dict[str, str]:
+    """Fixed scaling of each model, calibrated on ``scene_dir`` (the first scene of
+    :data:`CALIBRATION_PRESET`, or of the first preset) unless its calibration file exists;
+    returns the files per model."""
     from ..bench.calibrate import calibrate
 
-    cal_preset = CALIBRATION_PRESET if CALIBRATION_PRESET in presets else presets[0]
     cals = {}
     for model in DEMO_MODELS:
         cal = out / "calibration" / f"{model}.json"
         if not cal.exists():
             _log(f"calibrating fixed scaling of {model} on {cal_preset}")
-            calibrate(datasets[cal_preset][0], raw[cal_preset] / "predictions" / model, cal)
+            calibrate(scene_dir, raw[cal_preset] / "predictions" / model, cal)
         cals[model] = str(cal)
     return cals
-
-
-def _evaluate_all(presets, out: Path, raw: dict, datasets: dict, cals: dict, n_workers: int,
-                  timings: dict) -> dict[str, dict[str, Path]]:  # fmt: skip
-    """Every built scene through :func:`_evaluate_scene`, one worker each; returns the
-    evaluation folder per model and scene."""
-    results: dict[str, dict[str, Path]] = {m: {} for m in DEMO_MODELS}
-    jobs = [(str(s), str(raw[p]), str(out), cals) for p in presets for s in datasets[p]]
-    t0 = time.perf_counter()
-    with _pool(min(n_workers, len(jobs))) as pool:
-        for r in pool.map(_evaluate_scene, *zip(*jobs, strict=True)):
-            for model, d in r["dirs"].items():
-                results[model][r["scene"]] = Path(d)
-            timings.update(r["timings"])
-    timings["evaluate (parallel)"] = round(time.perf_counter() - t0, 1)
-    return results
 
 
 def _leaderboard(lb: Path, results: dict, quick: bool, seed: int, presets, frames, size) -> None:
