@@ -14,7 +14,7 @@ import pytest
 from uavid3d.camera import Camera, look_at
 from uavid3d.errors import InputError
 from uavid3d.mvs import colmap_io, testing
-from uavid3d.mvs.dense import clean_cloud, fuse, prepare_fusion_maps, upsample_depth
+from uavid3d.mvs.dense import _fusion_cache, clean_cloud, fuse, prepare_fusion_maps, upsample_depth
 from uavid3d.mvs.geometry import normals_from_depth
 from uavid3d.mvs.planesweep import SweepParams, View, sweep_view
 from uavid3d.mvs.qa import depth_vs_gt, lidar_check, read_lidar_points
@@ -119,10 +119,9 @@ def test_sweep_recovers_slanted_textured_plane():
 
 
 # -- the MVS pixel convention through pycolmap's stereo_fusion --------------------------------
-def test_fusion_of_exact_depth_maps_lands_on_the_surface(toy, tmp_path):
-    """Exact depth maps into the MVS workspace (principal point shifted by -0.5) and through
-    pycolmap's real stereo_fusion: the fused points lie on the true surface, and projected back
-    with the +0.5 projector they fill the frames."""
+def _exact_fusion_workspace(toy, tmp_path):
+    """The toy's exact depth maps and their normals in an MVS workspace, resampled for fusion
+    (x2): (model, MVS workspace, fusion workspace)."""
     root, scene, names, gt = toy
     model = colmap_io.read_workspace(root / "workspace")
     mvs = tmp_path / "mvs"
@@ -133,7 +132,15 @@ def test_fusion_of_exact_depth_maps_lands_on_the_surface(toy, tmp_path):
         colmap_io.write_array(mvs / "stereo/depth_maps" / f"{n}.geometric.bin", gt[n])
         colmap_io.write_array(mvs / "stereo/normal_maps" / f"{n}.geometric.bin",
                               normals_from_depth(gt[n], model.cameras[n]))  # fmt: skip
-    fws = prepare_fusion_maps(mvs, tmp_path / "fusion", names, 2)
+    return model, mvs, prepare_fusion_maps(mvs, tmp_path / "fusion", names, 2)
+
+
+def test_fusion_of_exact_depth_maps_lands_on_the_surface(toy, tmp_path):
+    """Exact depth maps into the MVS workspace (principal point shifted by -0.5) and through
+    pycolmap's real stereo_fusion: the fused points lie on the true surface, and projected back
+    with the +0.5 projector they fill the frames."""
+    root, scene, names, gt = toy
+    model, mvs, fws = _exact_fusion_workspace(toy, tmp_path)
     pts, nrm = fuse(fws, tmp_path / "fused.ply", options=CONFS["cpu-planesweep"]["fusion"])
     assert len(pts) > 160 * 320
     assert clean_cloud(pts).mean() > 0.95
@@ -149,6 +156,37 @@ def test_fusion_of_exact_depth_maps_lands_on_the_surface(toy, tmp_path):
     # Without the shift the same cloud would sit half a pixel off: check the shift is there.
     mv = colmap_io.read_workspace(mvs)
     np.testing.assert_allclose(mv.cameras[names[0]].cx, model.cameras[names[0]].cx - 0.5)
+
+
+def test_fusion_through_the_bounded_cache_gives_the_same_cloud(toy, tmp_path):
+    """Issue 17: fusion of many frames reads the maps through COLMAP's LRU cache, sized for a
+    number of frames of the fusion grid, instead of loading every frame up front; the
+    traversal is the same, so the cloud is too (compared bit for bit with the plain workspace).
+    The cloud comes back with the values open3d's reader gives, and COLMAP's unused
+    visibility file is not left behind."""
+    import open3d as o3d
+
+    root, scene, names, gt = toy
+    _, _, fws = _exact_fusion_workspace(toy, tmp_path)
+    opts = CONFS["cpu-planesweep"]["fusion"]
+    H, W = (2 * s for s in gt[names[0]].shape)
+    # Room for 6 of the 8 frames (COLMAP counts an RGB image, a depth and a 3-channel normal map).
+    assert _fusion_cache(fws, opts, 1, 6) == pytest.approx(6 * W * H * 19 / 2**30)
+    assert _fusion_cache(fws, opts, 1, 8) is None  # all fit: the faster plain workspace
+    assert _fusion_cache(fws, opts, 1) is None  # the default: 8 frames are far below its bound
+    assert _fusion_cache(fws, opts, 2, 6) is None  # the cache would force one thread
+    assert _fusion_cache(fws, {**opts, "use_cache": False}, 1, 6) is None  # explicit wins
+    plain = fuse(fws, tmp_path / "plain.ply", options=opts, num_threads=1)
+    # Every toy frame sees every point, so the LRU must hold all 8 (6 thrash: see dense.py).
+    cache = {**opts, "use_cache": True, "cache_size": 8 * W * H * 19 / 2**30}
+    cached = fuse(fws, tmp_path / "cached.ply", options=cache, num_threads=1)
+    assert len(plain[0]) > 160 * 320 and len(plain[1]) == len(plain[0])
+    for a, b in zip(plain, cached, strict=True):
+        np.testing.assert_array_equal(a, b)
+    pc = o3d.io.read_point_cloud(str(tmp_path / "cached.ply"))
+    np.testing.assert_array_equal(np.asarray(pc.points), cached[0])
+    np.testing.assert_array_equal(np.asarray(pc.normals), cached[1])
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".vis")]
 
 
 # -- view selection ----------------------------------------------------------------------------

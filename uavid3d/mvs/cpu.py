@@ -52,10 +52,10 @@ def run_cpu(model, mvs_root: Path, frames: list[str], sources: dict[str, list[st
             grays[n] = load_gray(model.image_path(n))
         return grays[n]
 
-    depths, stats = {}, {}
+    raw_dir, stats = mvs_root / "stereo/depth_maps", {}
     for i, n in enumerate(frames):
         t0 = time.perf_counter()
-        raw = mvs_root / "stereo/depth_maps" / f"{n}.photometric.bin"
+        raw = raw_dir / f"{n}.photometric.bin"
         resumed = raw.is_file()
         if resumed:
             d = read_array(raw)
@@ -69,7 +69,6 @@ def run_cpu(model, mvs_root: Path, frames: list[str], sources: dict[str, list[st
             if masks is not None and n in masks:
                 d[~masks[n]] = 0
             write_array(raw, d)
-        depths[n] = d
         stats[n] = {"sweep_s": time.perf_counter() - t0, "photometric_valid": float((d > 0).mean()),
                     "depth_range": list(ranges[n]), "sources": list(sources[n])}  # fmt: skip
         if resumed:
@@ -82,15 +81,28 @@ def run_cpu(model, mvs_root: Path, frames: list[str], sources: dict[str, list[st
         keep = set(frames[i + 1 : i + 6]) | {s for f in frames[i + 1 : i + 6] for s in sources[f]}
         for k in [k for k in grays if k not in keep]:
             del grays[k]
-    out = {}
-    for n in frames:
+    _filter_all(model, raw_dir, mvs_root / "stereo/normal_maps", frames, neighbours, cc, nc, stats)
+    return stats
+
+
+def _filter_all(model, raw_dir: Path, normal_dir: Path, frames, neighbours, cc, nc, stats) -> None:
+    """The consistency filter and normals of every frame (``<name>.geometric.bin``), from the
+    raw sweeps on disk. Only the maps of the frame and its neighbours are held, read back as
+    written (float32, so the same values as the sweep's): a bounded window, where keeping every
+    frame's maps grew by two maps a frame (issue 17)."""
+    window: dict[str, np.ndarray] = {}
+    swept = set(frames)
+    for i, n in enumerate(frames):
         t0 = time.perf_counter()
-        nb = [m for m in neighbours[n] if m in depths]
-        count, mean = consistency_check(n, depths, model.cameras, model.poses, nb,
+        nb = [m for m in neighbours[n] if m in swept]
+        for m in [n, *nb]:
+            if m not in window:
+                window[m] = read_array(raw_dir / f"{m}.photometric.bin")
+        count, mean = consistency_check(n, window, model.cameras, model.poses, nb,
                                         max_reproj_px=cc["max_reproj_px"],
                                         max_rel_depth=cc["max_rel_depth"])  # fmt: skip
         need = min(int(cc["min_consistent"]), len(nb))
-        d = depths[n]
+        d = window[n]
         ok = (d > 0) & (count >= max(need, 1))
         if cc["average"]:
             # Mean of the own depth and the consistent neighbours' depths: less noise for fusion.
@@ -98,9 +110,12 @@ def run_cpu(model, mvs_root: Path, frames: list[str], sources: dict[str, list[st
         d = np.where(ok, d, 0).astype(np.float32)
         nrm = normals_from_depth(d, model.cameras[n], step=nc["step"], smooth=nc["smooth"])
         d[np.abs(nrm).sum(axis=2) == 0] = 0  # COLMAP's fusion needs a normal per depth
-        out[n] = d
-        write_array(mvs_root / "stereo/depth_maps" / f"{n}.geometric.bin", d)
-        write_array(mvs_root / "stereo/normal_maps" / f"{n}.geometric.bin", nrm)
+        write_array(raw_dir / f"{n}.geometric.bin", d)
+        write_array(normal_dir / f"{n}.geometric.bin", nrm)
         stats[n]["consistency_s"] = time.perf_counter() - t0
         stats[n]["geometric_valid"] = float((d > 0).mean())
-    return stats
+        # Keep the maps the next frames need (video: their neighbours are nearby frames).
+        ahead = frames[i + 1 : i + 6]
+        keep = set(ahead) | {m for f in ahead for m in neighbours[f]}
+        for k in [k for k in window if k not in keep]:
+            del window[k]

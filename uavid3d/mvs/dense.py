@@ -17,8 +17,8 @@ from ..project import project_points
 from ..store import atomic_write_bytes
 from .colmap_io import read_array, write_array
 
-__all__ = ["FUSION_PRESETS", "prepare_fusion_maps", "fuse", "clean_cloud", "render_labels",
-           "upsample_depth"]  # fmt: skip
+__all__ = ["FUSION_PRESETS", "FUSION_CACHE_FRAMES", "prepare_fusion_maps", "fuse", "clean_cloud",
+           "render_labels", "upsample_depth", "read_ply_points"]  # fmt: skip
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +35,23 @@ FUSION_PRESETS = {
                      "max_normal_error": 10.0, "max_traversal_depth": 100,
                      "check_num_images": 10},
 }  # fmt: skip
+
+# Memory of COLMAP's fusion (issue 17): without its cache it loads every frame's image, depth
+# and normal map up front, 19 bytes per fusion-grid pixel (22 MB a frame at 384x768 with
+# fusion_upsample 2, 40 MB at 512x1024), i.e. memory growing with the frames. Its cache (an
+# LRU of ``cache_size`` GB) reads a frame's maps when the traversal reaches it: the same
+# traversal, so the same cloud (measured: identical points), but one fusion thread (ours is 1
+# anyway) and ~25 % more fusion time for the cache bookkeeping (55 s vs 43 s on 48 frames).
+# The LRU must hold every frame one point's traversal reaches (the frames that see the point,
+# linked through each frame's check_num_images overlapping ones) or it thrashes: on
+# flat-urban-a (48 frames, 384x768; the longest sparse track spans 43 frames) an LRU of 24
+# frames took over 5 minutes instead of 55 s, 33 frames did not slow down; on the 8-frame toy
+# (every frame sees every point) 6 frames never finished. So the cache holds the larger of
+# FUSION_CACHE_FRAMES frames and twice the longest sparse track, and is used only for more
+# frames than that (below, the plain workspace needs the same memory and is faster).
+FUSION_CACHE_FRAMES = 96
+# COLMAP's CachedWorkspace counts an RGB bitmap, a float depth map and a 3-float normal map.
+_FUSION_BYTES_PER_PIXEL = 3 + 4 + 12
 
 
 def upsample_depth(depth: np.ndarray, factor: int, *, max_rel_spread: float = 0.02) -> np.ndarray:
@@ -133,26 +150,110 @@ def prepare_fusion_maps(mvs_root: Path, fusion_root: Path, frames: list[str], fa
     return fusion_root
 
 
-def fuse(mvs_root: Path, out_ply: Path, *, options: dict,
-         mask_dir: Path | None = None, num_threads: int = -1) -> np.ndarray:  # fmt: skip
+def _array_shape(path: Path) -> tuple[int, int]:
+    """(W, H) from the header of a COLMAP dense array (``W&H&C&``)."""
+    with open(path, "rb") as f:
+        w, h = f.read(64).split(b"&")[:2]
+    return int(w), int(h)
+
+
+def _longest_track(mvs_root: Path, names: list[str]) -> int:
+    """The most of ``names`` that observe one sparse point of the workspace's model."""
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(mvs_root / "sparse"))
+    ids = {im.image_id for im in rec.images.values() if im.name in set(names)}
+    return max((len({e.image_id for e in p.track.elements} & ids) for p in rec.points3D.values()),
+               default=0)  # fmt: skip
+
+
+def _fusion_cache(mvs_root: Path, options: dict, num_threads: int,
+                  cache_frames: int | None = None) -> float | None:  # fmt: skip
+    """The cache size in GB that fusion of ``mvs_root`` runs with, None for none: room for
+    ``cache_frames`` frames of the fusion grid (default: see :data:`FUSION_CACHE_FRAMES`), only
+    with one thread (the cache runs one), more frames than that, and unless ``options`` set
+    ``use_cache`` themselves."""
+    if "use_cache" in options or int(num_threads) != 1:
+        return None
+    names = [n for n in (mvs_root / "stereo/fusion.cfg").read_text().splitlines() if n.strip()]
+    maps = [mvs_root / "stereo/depth_maps" / f"{n}.geometric.bin" for n in names]
+    maps = [p for p in maps if p.is_file()]
+    if cache_frames is None:
+        if len(maps) <= FUSION_CACHE_FRAMES:
+            return None
+        cache_frames = max(FUSION_CACHE_FRAMES, 2 * _longest_track(mvs_root, names))
+    if len(maps) <= cache_frames:
+        return None
+    frame_bytes = max(w * h for w, h in map(_array_shape, maps)) * _FUSION_BYTES_PER_PIXEL
+    return cache_frames * frame_bytes / 2**30
+
+
+def fuse(mvs_root: Path, out_ply: Path, *, options: dict, mask_dir: Path | None = None,
+         num_threads: int = -1,
+         cache_frames: int | None = None) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """pycolmap ``stereo_fusion`` of the workspace; returns the fused points (N, 3) float64
-    and normals (N, 3) as a tuple."""
-    import open3d as o3d
+    and normals (N, 3) as a tuple. With one thread and more frames than a cache of
+    ``cache_frames`` frames holds (default: see :data:`FUSION_CACHE_FRAMES`) the maps are read
+    through COLMAP's cache instead of all loaded up front (same points)."""
     import pycolmap
 
     opts = pycolmap.StereoFusionOptions()
     for k, v in options.items():
         setattr(opts, k, v)
     opts.num_threads = int(num_threads)
+    cache_gb = _fusion_cache(Path(mvs_root), options, num_threads, cache_frames)
+    if cache_gb is not None:
+        opts.use_cache, opts.cache_size = True, cache_gb
+        log.info("fusion reads the maps through a %.2f GB cache", cache_gb)
     if mask_dir is not None:
         opts.mask_path = str(mask_dir)
     out_ply.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_ply.with_name(f".{out_ply.name}.tmp.ply")
+    # It also builds and returns a Reconstruction of the fused points, the stage's memory peak
+    # (~250 bytes a point at the end of the call, issue 17): dropped at once.
     pycolmap.stereo_fusion(str(tmp), str(mvs_root), input_type="geometric", options=opts,
                            output_type="ply")  # fmt: skip
-    pc = o3d.io.read_point_cloud(str(tmp))
+    # COLMAP writes the points' visibility beside the cloud (~8 bytes a point): not used.
+    Path(f"{tmp}.vis").unlink(missing_ok=True)
+    pts, nrm = read_ply_points(tmp)
     tmp.replace(out_ply)
-    return np.asarray(pc.points, dtype=np.float64), np.asarray(pc.normals, dtype=np.float64)
+    return pts, nrm
+
+
+_PLY_TYPES = {"char": "i1", "uchar": "u1", "short": "<i2", "ushort": "<u2", "int": "<i4",
+              "uint": "<u4", "float": "<f4", "double": "<f8"}  # fmt: skip
+
+
+def read_ply_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Points and normals (N, 3) float64 (normals (0, 3) when absent) of a binary
+    little-endian PLY with one ``vertex`` element, as COLMAP writes it; the values open3d's
+    reader gives, without its three float64 copies of the cloud (points, normals, colours)."""
+    path = Path(path)
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    end = head.find(b"end_header\n")
+    lines = head[: max(end, 0)].decode("ascii", "replace").splitlines()
+    if end < 0 or not lines or lines[0] != "ply" or "format binary_little_endian 1.0" not in lines:
+        raise InputError(f"{path}: not a binary little-endian PLY")
+    n, fields = 0, []
+    for line in lines:
+        w = line.split()
+        if w[:2] == ["element", "vertex"]:
+            n = int(w[2])
+        elif w[:1] == ["element"]:
+            raise InputError(f"{path}: PLY element {w[1]!r} besides the vertices")
+        elif w[:1] == ["property"] and len(w) == 3 and w[1] in _PLY_TYPES:
+            fields.append((w[2], _PLY_TYPES[w[1]]))
+        elif w[:1] == ["property"]:
+            raise InputError(f"{path}: unsupported PLY property {line!r}")
+    v = np.fromfile(path, dtype=np.dtype(fields), count=n, offset=end + len(b"end_header\n"))
+    if len(v) != n:
+        raise InputError(f"{path}: {len(v)} vertices, header says {n}")
+    names = v.dtype.names
+    pts = np.stack([v[c] for c in "xyz"], 1).astype(np.float64)
+    if not all(c in names for c in ("nx", "ny", "nz")):
+        return pts, np.zeros((0, 3))
+    return pts, np.stack([v[c] for c in ("nx", "ny", "nz")], 1).astype(np.float64)
 
 
 def clean_cloud(points: np.ndarray, *, nb_neighbors: int = 20, std_ratio: float = 2.0,

@@ -344,7 +344,8 @@ def _label_stats(d: np.ndarray) -> dict:
 
 def _write_labels(out: Path, cloud: np.ndarray, model, frames, conf, mask_arrays) -> tuple[dict, list]:
     """``depth/<name>.npy`` per frame; returns the per-frame label figures and the labelled
-    views (camera at the label size, pose, depth) for the roof check."""
+    views (camera at the label size, pose, label file) for the roof check, which reads the
+    labels back one at a time (holding them all grew by a label map a frame)."""
     lc = conf["labels"]
     stats, views_for_qa = {}, []
     # float32 is exact enough near the origin of the shifted world frame and halves the
@@ -359,7 +360,7 @@ def _write_labels(out: Path, cloud: np.ndarray, model, frames, conf, mask_arrays
         cam = model.cameras[n]
         if d.shape != cam.shape:
             cam = cam.resize(d.shape[1], d.shape[0])
-        views_for_qa.append((cam, model.poses[n], d))
+        views_for_qa.append((cam, model.poses[n], out / depth_relpath(n)))
         stats[n] = _label_stats(d)
     return stats, views_for_qa
 
@@ -374,7 +375,8 @@ def _roof_check(cloud: np.ndarray, lidar: list[Path], lidar_shift, views_for_qa,
     to_crs, las_crs = lidar_crs or (None, None)
     L = read_lidar_points(lidar, classes=tuple(conf["lidar"]["classes"]), shift=lidar_shift,
                           bbox=(lo, hi), to_crs=to_crs, las_crs=las_crs)  # fmt: skip
-    roof = lidar_check(cloud, L, views=views_for_qa, k=conf["lidar"]["k"])
+    views = ((cam, T, np.load(path)) for cam, T, path in views_for_qa)
+    roof = lidar_check(cloud, L, views=views, k=conf["lidar"]["k"])
     roof["classes"] = list(conf["lidar"]["classes"])
     log.info("LiDAR roof check: %s", roof["point_to_surface"])
     return roof
