@@ -99,8 +99,10 @@ def test_json_markdown_and_png_agree(curve):
             f"{r['whole_s_per_frame']:.3f}"
         ]
         assert cost[2:9] == want
-        assert cost[9].startswith(f"{r['registered']}/{n} ")
-        assert cost[10:13] == [f"{r['camera_error_m'][k]:.3f}" for k in ("median", "p90", "max")]
+        cpu = sum(f["cpu_s"] for f in r["stages"].values()) / n
+        assert cost[9] == f"{cpu:.3f}"
+        assert cost[10].startswith(f"{r['registered']}/{n} ")
+        assert cost[11:14] == [f"{r['camera_error_m'][k]:.3f}" for k in ("median", "p90", "max")]
         mem = [c.strip() for c in lines[1].strip("|").split("|")]
         assert mem[2:] == [f"{r['stages'][s]['peak_mb']:.0f}" for s in res["stages"]] + [
             f"{r['peak_mb']:.0f}"
@@ -110,7 +112,10 @@ def test_json_markdown_and_png_agree(curve):
     assert s["ratio"] == pytest.approx(
         _row(res, 8)["whole_s_per_frame"] / _row(res, 6)["whole_s_per_frame"]
     )
-    assert re.search(rf"at 8 frames / at 6 frames = {s['ratio']:.2f}", md)
+    cpu = [sum(f["cpu_s"] for f in _row(res, k)["stages"].values()) / k for k in (8, 6)]
+    assert s["cpu_ratio"] == pytest.approx(cpu[0] / cpu[1])
+    assert re.search(rf"at 8 frames / at 6 frames = {s['ratio']:.2f} in wall seconds, "
+                     rf"{s['cpu_ratio']:.2f} in CPU seconds", md)  # fmt: skip
     import matplotlib.image
 
     img = matplotlib.image.imread(out / "build_curve.png")
@@ -164,3 +169,24 @@ def test_memory_guard_stops_a_stage_and_the_curve_goes_on(curve, tmp_path):
     for r in full["rows"]:
         for f in r["stages"].values():
             assert 0.5 * f["peak_mb"] <= f["sampled_tree_mb"] <= 1.05 * f["peak_mb"] + 1
+
+
+def test_a_curve_run_until_before_georeg_reports_no_camera_verdict():
+    """Rows without camera figures (``--until frames``): the ratios are measured, the
+    registration and camera targets are 'not measured' rather than failed (the summary once
+    said 'registered 0.0 %' of a curve that ran no SfM)."""
+    from uavid3d.perf.build_curve import summarize
+    from uavid3d.perf.build_plot import target_lines
+
+    def row(n, wall, cpu):
+        return {"mapper": "global", "frames": n, "complete": True, "whole_s_per_frame": wall / n,
+                "stages": {"frames": {"seconds": wall, "cpu_s": cpu}}}  # fmt: skip
+
+    rows = [row(48, 6.0, 9.0), row(96, 18.0, 9.0)]
+    s = summarize(rows)["global"]
+    assert s["ratio"] == pytest.approx(1.5) and s["cpu_ratio"] == pytest.approx(0.5)
+    assert s["targets"] == {"ratio_at_most_2": True, "cpu_ratio_at_most_2": True,
+                            "registered_at_least_95pct": None, "all_centres_within_0.1m": None}  # fmt: skip
+    (line,) = target_lines({"summary": {"global": s}, "rows": rows})
+    assert "1.50 in wall seconds, 0.50 in CPU seconds" in line
+    assert "registered - % at 96 (>= 95 %: not measured)" in line and "0.0 %" not in line

@@ -401,9 +401,22 @@ def curve_case(out: Path, *, preset: str, mapper: str, n: int, size, seed: int, 
     return row
 
 
+def whole_cpu_s_per_frame(r: dict) -> float | None:
+    """CPU seconds (user + system of the stage processes and their children) per frame of a
+    complete row: the cost that other jobs on the machine do not inflate the way they inflate
+    wall seconds. None where a stage's CPU time is unknown (built before the harness measured
+    it, or rebuilt inside a later stage's process)."""
+    if not r["complete"]:
+        return None
+    cpu = [f.get("cpu_s") for f in r["stages"].values()]
+    return None if any(c is None for c in cpu) else sum(cpu) / r["frames"]
+
+
 def summarize(rows: list[dict]) -> dict:
     """Per mapper: whole-build cost per frame at the largest complete size over the cost at
-    :data:`REFERENCE_FRAMES` (or the smallest complete size), and the issue's targets there."""
+    :data:`REFERENCE_FRAMES` (or the smallest complete size), in wall and in CPU seconds, and
+    the issue's targets there (None: not measured, e.g. a curve run ``--until`` before the
+    georeferencing has no camera figures)."""
     out = {}
     for mapper in dict.fromkeys(r["mapper"] for r in rows):
         done = sorted(
@@ -418,11 +431,15 @@ def summarize(rows: list[dict]) -> dict:
             if ref["whole_s_per_frame"]
             else None
         )
-        ce = top.get("camera_error_m") or {}
+        c_top, c_ref = whole_cpu_s_per_frame(top), whole_cpu_s_per_frame(ref)
+        cpu_ratio = c_top / c_ref if c_top is not None and c_ref else None
+        ce, reg = top.get("camera_error_m") or {}, top.get("registered_fraction")
         out[mapper] = {"ref_frames": ref["frames"], "top_frames": top["frames"], "ratio": ratio,
-                       "targets": {"ratio_at_most_2": ratio is not None and ratio <= 2.0,
-                                   "registered_at_least_95pct": top.get("registered_fraction", 0) >= 0.95,
-                                   "all_centres_within_0.1m": ce.get("max") is not None and ce["max"] <= 0.1}}  # fmt: skip
+                       "cpu_ratio": cpu_ratio,
+                       "targets": {"ratio_at_most_2": None if ratio is None else ratio <= 2.0,
+                                   "cpu_ratio_at_most_2": None if cpu_ratio is None else cpu_ratio <= 2.0,
+                                   "registered_at_least_95pct": None if reg is None else reg >= 0.95,
+                                   "all_centres_within_0.1m": None if ce.get("max") is None else ce["max"] <= 0.1}}  # fmt: skip
     return out
 
 

@@ -24,7 +24,10 @@ def _cost_line(r: dict, stages: list[str]) -> str:
     notes = r.get("error") or ("" if r["complete"] else "incomplete")
     qa = [q for s in r["stages"].values() for q in s.get("qa_failures", [])]
     notes = "; ".join(x for x in [notes, *(f"QA: {q}" for q in qa)] if x)
-    return (f"| {r['mapper']} | {n} | " + " | ".join(per) + f" | {_f(r['whole_s_per_frame'])} | {reg} | "
+    from .build_curve import whole_cpu_s_per_frame
+
+    return (f"| {r['mapper']} | {n} | " + " | ".join(per) + f" | {_f(r['whole_s_per_frame'])} | "
+            f"{_f(whole_cpu_s_per_frame(r))} | {reg} | "
             f"{_f(ce.get('median'))} | {_f(ce.get('p90'))} | {_f(ce.get('max'))} | {notes} |")  # fmt: skip
 
 
@@ -38,12 +41,14 @@ def target_lines(res: dict) -> list[str]:
             if r["mapper"] == mapper and r["frames"] == s["top_frames"] and r["complete"]
         )
         t, ce = s["targets"], top.get("camera_error_m") or {}
-        yes = {True: "yes", False: "no"}
+        yes = {True: "yes", False: "no", None: "not measured"}
+        reg = top.get("registered_fraction")
         out.append(f"**{mapper} mapper**: whole-build cost per frame at {s['top_frames']} frames / at "
-                   f"{s['ref_frames']} frames = {_f(s['ratio'], '{:.2f}')} (at most 2: {yes[t['ratio_at_most_2']]}); "
-                   f"registered {100 * top.get('registered_fraction', 0):.1f} % at {s['top_frames']} (>= 95 %: "
-                   f"{yes[t['registered_at_least_95pct']]}); camera centres within {_f(ce.get('max'))} m of the truth "
-                   f"(all within 0.1 m: {yes[t['all_centres_within_0.1m']]}).")  # fmt: skip
+                   f"{s['ref_frames']} frames = {_f(s['ratio'], '{:.2f}')} in wall seconds, "
+                   f"{_f(s.get('cpu_ratio'), '{:.2f}')} in CPU seconds (at most 2: {yes[t['ratio_at_most_2']]} / "
+                   f"{yes[t.get('cpu_ratio_at_most_2')]}); registered {_f(None if reg is None else 100 * reg, '{:.1f}')} % "
+                   f"at {s['top_frames']} (>= 95 %: {yes[t['registered_at_least_95pct']]}); camera centres within "
+                   f"{_f(ce.get('max'))} m of the truth (all within 0.1 m: {yes[t['all_centres_within_0.1m']]}).")  # fmt: skip
     return out
 
 
@@ -56,8 +61,8 @@ def markdown_table(res: dict) -> str:
              "records' wall clock divided by the frames; camera centres against the synthetic truth after "
              "georeferencing.", "",
              "| mapper | frames | " + " | ".join(f"{s} s/frame" for s in stages)
-             + " | whole s/frame | registered | camera median (m) | camera p90 (m) | camera max (m) | notes |",
-             "|" + "---|" * (len(stages) + 8)]  # fmt: skip
+             + " | whole s/frame | whole CPU s/frame | registered | camera median (m) | camera p90 (m) | camera max (m) | notes |",
+             "|" + "---|" * (len(stages) + 9)]  # fmt: skip
     lines += [_cost_line(r, stages) for r in res["rows"]]
     lines += ["", f"Peak memory per stage (MB): {res['memory_method']}.", "",
               "| mapper | frames | " + " | ".join(stages) + " | max |", "|" + "---|" * (len(stages) + 3)]  # fmt: skip
