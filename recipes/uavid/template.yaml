@@ -32,6 +32,11 @@ frames:
 # and the sfm stage undistorts the frames (pycolmap) and rescales K to 512x1024.
 sfm:
   preset: oblique                  # affine SIFT, sequential matching + local vocabulary tree
+  # The incremental mapper (this preset's), not oblique-global: on the build cost curve
+  # (`uavid3d perf --build`, flat-urban-a at 384x768, README) its SfM took 0.62-0.64x the
+  # global mapper's CPU time at 24, 48 and 96 frames a scene, with every frame registered and
+  # the same camera error after georeferencing (median 0.05-0.07 m), and its cost per frame
+  # grew no faster (x1.24 vs x1.20 from 24 to 96 frames). Beyond 96 frames it is unmeasured.
   camera_mode: per_sequence        # zoom and focus may differ between flights
 georef:
   preset: gcp-icp

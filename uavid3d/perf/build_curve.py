@@ -424,7 +424,8 @@ def summarize(rows: list[dict]) -> dict:
         )
         if len(done) < 2:
             continue
-        ref = next((r for r in done if r["frames"] == REFERENCE_FRAMES), done[0])
+        # the largest size against the reference (never against itself: then the smallest)
+        ref = next((r for r in done[:-1] if r["frames"] == REFERENCE_FRAMES), done[0])
         top = done[-1]
         ratio = (
             top["whole_s_per_frame"] / ref["whole_s_per_frame"]
