@@ -89,24 +89,25 @@ def scaled_icp(src: np.ndarray, tgt: np.ndarray, init: np.ndarray, *, voxels, ma
             s_d, t_d, dist, T, reg.TransformationEstimationPointToPoint(with_scaling=with_scaling),
             reg.ICPConvergenceCriteria(relative_fitness=1e-7, relative_rmse=1e-7, max_iteration=iterations),
         )  # fmt: skip
+        level = {"voxel_m": v, "max_corr_m": dist, "fitness": round(float(res.fitness), 9)}
         if res.fitness > 0:  # no correspondence at all leaves the estimate where it was
             # open3d sums with TBB in a thread-dependent order: the last bits differ between
             # runs. Rounding far below any physical meaning keeps builds byte-identical.
             new = np.round(np.asarray(res.transformation), 9)
             det, det0 = np.linalg.det(new[:3, :3]), np.linalg.det(T[:3, :3])
-            if not det > min_scale_ratio**3 * det0:
-                levels.append({"voxel_m": v, "max_corr_m": dist, "fitness": round(float(res.fitness), 9),
-                               "rejected": f"the estimate collapsed (det {det:.3g} from {det0:.3g}); "
-                                           "coarse-to-fine stopped at the level before"})  # fmt: skip
-                if progress:
-                    progress(levels[-1])
-                break
-            T = new
-        levels.append({"voxel_m": v, "max_corr_m": dist, "fitness": round(float(res.fitness), 9),
-                       "inlier_rmse_m": round(float(res.inlier_rmse), 9), "scale": sim3_from_matrix(T)[0],
-                       "kind": ("scaled" if with_scaling else "rigid") + " point-to-point (open3d)"})  # fmt: skip
+            if det > min_scale_ratio**3 * det0:
+                T = new
+            else:
+                level["rejected"] = (f"the estimate collapsed (det {det:.3g} from {det0:.3g}); "
+                                     "coarse-to-fine stopped at the level before")  # fmt: skip
+        if "rejected" not in level:
+            level.update({"inlier_rmse_m": round(float(res.inlier_rmse), 9), "scale": sim3_from_matrix(T)[0],
+                          "kind": ("scaled" if with_scaling else "rigid") + " point-to-point (open3d)"})  # fmt: skip
+        levels.append(level)
         if progress:
-            progress(levels[-1])
+            progress(level)
+        if "rejected" in level:
+            break
     return T, levels
 
 

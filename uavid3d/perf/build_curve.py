@@ -124,18 +124,25 @@ def _synth(out: Path, preset: str, seed: int, per_seq: int, size) -> Path:
     return raw
 
 
+def _proc_mb(path: str, field: str) -> float | None:
+    """A ``field: <n> kB`` line of a ``/proc`` file (``status``, ``meminfo``) in MB; None when
+    the file or the field is missing (a process that has exited, or not Linux)."""
+    try:
+        for line in Path(path).read_text().splitlines():
+            if line.startswith(field + ":"):
+                return int(line.split()[1]) / 1024
+    except (OSError, ValueError):
+        pass
+    return None
+
+
 def _hwm_mb() -> float:
     """Peak resident set of this process in MB: ``VmHWM`` (per address space, so a spawned
     process starts from its own, where ``ru_maxrss`` keeps the parent's size at the fork)."""
     import resource
 
-    try:
-        for line in Path("/proc/self/status").read_text().splitlines():
-            if line.startswith("VmHWM:"):
-                return int(line.split()[1]) / 1024
-    except OSError:
-        pass
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    hwm = _proc_mb("/proc/self/status", "VmHWM")
+    return hwm if hwm is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 def _stage_child(spec: dict, stage: str) -> dict:
@@ -180,14 +187,8 @@ def _tree_rss_mb(pid: int) -> float:
     total, todo = 0.0, [pid]
     while todo:
         q = todo.pop()
+        total += _proc_mb(f"/proc/{q}/status", "VmRSS") or 0.0
         try:
-            status = Path(f"/proc/{q}/status").read_text()
-            total += (
-                next(
-                    (int(ln.split()[1]) for ln in status.splitlines() if ln.startswith("VmRSS:")), 0
-                )
-                / 1024
-            )
             for t in Path(f"/proc/{q}/task").iterdir():
                 todo += [int(c) for c in (t / "children").read_text().split()]
         except (OSError, ValueError):
@@ -196,13 +197,7 @@ def _tree_rss_mb(pid: int) -> float:
 
 
 def _mem_available_mb() -> float | None:
-    try:
-        for ln in Path("/proc/meminfo").read_text().splitlines():
-            if ln.startswith("MemAvailable:"):
-                return int(ln.split()[1]) / 1024
-    except OSError:
-        pass
-    return None
+    return _proc_mb("/proc/meminfo", "MemAvailable")
 
 
 class StageStopped(UavidError):

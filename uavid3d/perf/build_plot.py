@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from .build_curve import whole_cpu_s_per_frame
+
 __all__ = ["markdown_table", "plot_curve", "target_lines"]
 
 _STYLE = {"global": "-", "incremental": "--"}
@@ -24,8 +26,6 @@ def _cost_line(r: dict, stages: list[str]) -> str:
     notes = r.get("error") or ("" if r["complete"] else "incomplete")
     qa = [q for s in r["stages"].values() for q in s.get("qa_failures", [])]
     notes = "; ".join(x for x in [notes, *(f"QA: {q}" for q in qa)] if x)
-    from .build_curve import whole_cpu_s_per_frame
-
     return (f"| {r['mapper']} | {n} | " + " | ".join(per) + f" | {_f(r['whole_s_per_frame'])} | "
             f"{_f(whole_cpu_s_per_frame(r))} | {reg} | "
             f"{_f(ce.get('median'))} | {_f(ce.get('p90'))} | {_f(ce.get('max'))} | {notes} |")  # fmt: skip
