@@ -166,9 +166,8 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     # 4. leaderboard and report
     _leaderboard(out / "leaderboard", results, quick, seed, presets, frames, size)
     timings["total"] = round(time.perf_counter() - t_start, 1)
-    cal_preset = CALIBRATION_PRESET if CALIBRATION_PRESET in presets else presets[0]
     report = write_report(out, results, datasets, build_info, timings, raw=raw, models=DEMO_MODELS,
-                          calibration_preset=cal_preset, max_frames=DEMO_REPORT_FRAMES,
+                          calibration_preset=run.cal_preset, max_frames=DEMO_REPORT_FRAMES,
                           workers=n_workers)  # fmt: skip
     _log(f"done in {timings['total']} s: {report}")
     return report
