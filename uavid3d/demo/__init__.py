@@ -169,7 +169,8 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     report = write_report(out, results, datasets, build_info, timings, raw=raw, models=DEMO_MODELS,
                           calibration_preset=run.cal_preset, max_frames=DEMO_REPORT_FRAMES,
                           workers=n_workers)  # fmt: skip
-    _log(f"done in {timings['total']} s: {report}")
+    # The report's own paper experiments run inside write_report, after its timings table.
+    _log(f"done in {time.perf_counter() - t_start:.1f} s ({timings['total']} s before the report): {report}")
     return report
 
 
