@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 
 from uavid3d import PROTOCOL_VERSION
 from uavid3d.camera import Camera, pose_angles, transform_points
+from uavid3d.errors import InputError
 from uavid3d.project import project_points
 from uavid3d.store import read_dataset, read_scene, verify
 
@@ -376,6 +377,28 @@ def test_same_seed_same_bytes(tmp_path):
         assert sorted(f for fs in tiles.values() for f in fs) == sorted(k for k in d if k.startswith("lidar/"))
     assert dc.get("sequences/seq1/Images/000000.png") != da["sequences/seq1/Images/000000.png"]
 
+
+
+def test_a_subset_of_sequences_is_the_full_worlds_sequences(tmp_path, tiny):
+    """Rendering only area b's sequence gives its files byte for byte as in the full world
+    (same LiDAR, GDEM, GCP targets and pixel noise), and nothing of the other sequences."""
+    from uavid3d.synth import generate
+
+    sub = generate("tiny", tmp_path / "b", seed=SEED, progress=False, sequences=["seq3"])
+    full, part = _digest(tiny), _digest(sub)
+    gt_b = "gt/tiny-b/"
+    for k, v in part.items():
+        if k in ("world.json", "gcp_list.txt", "gt/dataset.json"):
+            continue
+        assert full.get(k) == v, k
+    assert not any("seq1" in k or "seq2" in k or k.startswith("gt/tiny-a/") for k in part)
+    assert any(k.startswith(gt_b) for k in part) and any(k.startswith("lidar/") for k in part)
+    # the GCP list: exactly the full list's lines of seq3's images
+    lines = (tiny / "gcp_list.txt").read_text().splitlines()
+    assert (sub / "gcp_list.txt").read_text().splitlines() == [lines[0]] + [l for l in lines[1:] if " seq3/" in l]
+    assert json.loads((sub / "world.json").read_text())["rendered_sequences"] == ["seq3"]
+    with pytest.raises(InputError, match="seq9"):
+        generate("tiny", tmp_path / "x", seed=SEED, progress=False, sequences=["seq9"])
 
 # -- units ---------------------------------------------------------------------------------------
 @settings(max_examples=40, deadline=None)

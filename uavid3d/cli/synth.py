@@ -54,6 +54,9 @@ def register(subparsers) -> None:
     p.add_argument("--video", action="store_true", help="also write sequences/<seq>/<seq>.mp4")
     p.add_argument("--srt", action="store_true",
                    help="also write flightlog/<seq>.SRT (the flight as DJI per-frame telemetry)")  # fmt: skip
+    p.add_argument("--sequences", nargs="+", default=None, metavar="SEQ",
+                   help="render only these sequences, e.g. seq3 (default: all); the world, LiDAR, "
+                   "GDEM and GCP targets stay the whole preset's")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=main)
 
@@ -68,7 +71,7 @@ def main(args) -> int:
     out = generate(args.preset, args.out, seed=args.seed, frames=args.frames, size=args.size,
                    preview=args.preview, distortion=True if args.lens_distortion else None,
                    video=args.video, progress=not args.no_progress, timings=tm,
-                   srt=args.srt)  # fmt: skip
+                   srt=args.srt, sequences=args.sequences)  # fmt: skip
     parts = ", ".join(f"{k[:-2]} {v:.1f} s" for k, v in tm.items() if k != "total_s")
     print(f"synth {args.preset} (seed {args.seed}) -> {out} in {tm['total_s']:.1f} s ({parts})")
     return 0

@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import PROTOCOL_VERSION, __version__
 from ..camera import Camera
+from ..errors import InputError
 from ..store import (
     FrameRecord,
     SceneMeta,
@@ -58,6 +59,7 @@ def generate(
     progress: bool = True,
     timings: dict | None = None,
     srt: bool = False,
+    sequences=None,
 ) -> Path:
     """Write the synthetic world of ``preset`` to ``out`` and return ``out``.
 
@@ -75,6 +77,10 @@ def generate(
         progress: tqdm progress bar on stderr.
         timings: if a dict is given, stage durations (s) are stored in it.
         srt: also write ``flightlog/<seq>.SRT``, the flight as DJI's per-frame video telemetry.
+        sequences: render and record only these sequences (default: all). The world, its LiDAR,
+            GDEM and GCP targets are the whole preset's, so every file of a rendered sequence
+            is the same as in a full synthesis; a GT scene is written for each area that has
+            a rendered sequence.
     """
     t_start = time.perf_counter()
     tm = timings if timings is not None else {}
@@ -83,7 +89,7 @@ def generate(
     out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.perf_counter()
-    run = _world_and_flights(p, seed, out)
+    run = _world_and_flights(p, seed, out, sequences)
     tm["world_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     scans, lidar_files = _write_lidar(run)
@@ -94,7 +100,7 @@ def generate(
 
     t0 = time.perf_counter()
     areas_used = [a.spec.name for a in run.world.areas
-                  if any(f["area"] == a.spec.name for f in run.frames)]  # fmt: skip
+                  if any(f["area"] == a.spec.name for f in run.rendered)]  # fmt: skip
     writers = {a: SceneWriter(out / "gt", _scene_meta(run, a, lidar_files, gdem_rel))
                for a in areas_used}  # fmt: skip
     renderer = Renderer(run.world)
@@ -125,7 +131,12 @@ class _Run:
     world: World
     cam: Camera
     trajs: dict  # sequence -> camera_poses(...)
-    frames: list[dict]  # seq, index, area, pose, image, id
+    frames: list[dict]  # seq, index, area, pose, image, id: every sequence's
+    keep: tuple[str, ...]  # the sequences rendered and recorded
+
+    @property
+    def rendered(self) -> list[dict]:
+        return [f for f in self.frames if f["seq"] in self.keep]
 
 
 def _with_distortion(p: Preset, distortion) -> Preset:
@@ -139,8 +150,14 @@ def _with_distortion(p: Preset, distortion) -> Preset:
     return replace(p, camera=replace(p.camera, distortion=dist))
 
 
-def _world_and_flights(p: Preset, seed: int, out: Path) -> _Run:
-    """The world, the camera, every sequence's poses and the GCP targets (which need them)."""
+def _world_and_flights(p: Preset, seed: int, out: Path, sequences=None) -> _Run:
+    """The world, the camera, every sequence's poses and the GCP targets (which need them:
+    all of them, so that the targets do not depend on which sequences are rendered)."""
+    names = [s.name for s in p.sequences]
+    keep = tuple(names if sequences is None else sequences)
+    unknown = sorted(set(keep) - set(names))
+    if unknown or not keep:
+        raise InputError(f"--sequences: preset {p.name!r} has sequences {names}, not {unknown or list(keep)}")
     world = build_world(p, seed)
     cam = make_camera(p.camera)
     trajs = {s.name: camera_poses(world, s) for s in p.sequences}
@@ -152,7 +169,7 @@ def _world_and_flights(p: Preset, seed: int, out: Path) -> _Run:
                                "id": FrameRecord.make_id(s.name, i)})  # fmt: skip
     world.scene("video")
     sensors.place_gcps(world, frame_list, cam)
-    return _Run(p, seed, out, world, cam, trajs, frame_list)
+    return _Run(p, seed, out, world, cam, trajs, frame_list, keep)
 
 
 def _write_lidar(run: _Run) -> tuple[dict, dict[str, list[str]]]:
@@ -175,7 +192,7 @@ def _scene_meta(run: _Run, a: str, lidar_files: dict, gdem_rel: str) -> SceneMet
     """The GT scene of area ``a``: its metadata and ``sources`` (paths from the scene folder)."""
     p, geo, seed = run.p, run.p.geo, run.seed
     sid = scene_id_of(p.name, a)
-    seqs = [s.name for s in p.sequences if s.area == a]
+    seqs = [s.name for s in p.sequences if s.area == a and s.name in run.keep]
     rel = "../../"
     return SceneMeta(
         scene_id=sid, crs=geo.crs, global_shift=run.world.global_shift,
@@ -215,7 +232,7 @@ class _FrameWriter:
         self.run, self.writers, self.video, self.videos = run, writers, video, {}
         self.predictors = {
             (m, s.name): SequencePredictor(MODELS[m], run.seed, s.name, p.camera.size, s.frames)
-            for m in p.predictions for s in p.sequences}  # fmt: skip
+            for m in p.predictions for s in p.sequences if s.name in run.keep}  # fmt: skip
 
     def __call__(self, f: dict, fr, raw) -> None:
         run, out = self.run, self.run.out
@@ -244,11 +261,11 @@ def _render_frames(run: _Run, renderer, writers: dict, video: bool, preview: boo
     one of the first sequence) when ``preview``, else None."""
     write_frame = _FrameWriter(run, writers, video)
     cam, dist = run.cam, run.p.camera.distortion
-    it = run.frames
+    it = run.rendered
     if progress:
         from tqdm import tqdm
 
-        it = tqdm(run.frames, desc=f"synth {run.p.name}", unit="frame")
+        it = tqdm(it, desc=f"synth {run.p.name}", unit="frame")
     preview_frame = None
     # rendering (open3d + numpy) overlaps with encoding/writing/predictions of the last frame
     with ThreadPoolExecutor(max_workers=1) as pool:
@@ -275,9 +292,12 @@ def _render_frames(run: _Run, renderer, writers: dict, video: bool, preview: boo
 def _write_records(run: _Run, writers: dict, areas_used: list[str], *, srt: bool = False) -> None:
     """GCPs, flight logs, the predictions' model cards, the GT scenes and their index."""
     p, world, out = run.p, run.world, run.out
+    # observed in every sequence's frames, then kept for the rendered ones: the pixel noise
+    # draws do not depend on which sequences are rendered
     obs = sensors.gcp_observations(world, run.frames, run.cam, p.camera.distortion)
-    sensors.write_gcp_list(world, obs, out / "gcp_list.txt")
-    for s in p.sequences:
+    images = {f["image"] for f in run.rendered}
+    sensors.write_gcp_list(world, [o for o in obs if o["image"] in images], out / "gcp_list.txt")
+    for s in [s for s in p.sequences if s.name in run.keep]:
         rows = sensors.flight_log(world, s, run.trajs[s.name])
         sensors.write_flight_log(rows, out / "flightlog" / f"{s.name}.csv")
         if srt:
@@ -311,6 +331,7 @@ def _world_info(run: _Run, gd: dict, gdem_rel: str, lidar_files: dict, scans: di
                    "model": "PINHOLE" if dist is None else "OPENCV",
                    "distortion_k1_k2_p1_p2": None if dist is None else list(dist),
                    "note": "raw frames in sequences/ are distorted when the model is OPENCV; gt/ is pinhole"},
+        "rendered_sequences": list(run.keep),
         "sequences": {s.name: {"area": s.area, "kind": s.kind, "frames": s.frames, "fps": s.fps,
                                "home": trajs[s.name]["home"].tolist(), "rel_alt_m": trajs[s.name]["rel_alt"],
                                "scene": scene_id_of(p.name, s.area)} for s in p.sequences},
