@@ -34,3 +34,14 @@ def test_quick_demo_runs_the_whole_chain(tmp_path):
     assert "demo-da-like" in lb or "da-like" in lb
     # a second run resumes from what is there
     assert run_demo(tmp_path, quick=True) == report
+    # the report's timings include the whole run (its paper experiments too)
+    assert "whole demo" in report.read_text() and "report: paper experiments" in report.read_text()
+    # `uavid3d perf --demo-evaluation`: the phase again in both configurations, on this folder
+    from uavid3d.perf.evaluation import ISSUE_METHODS, demo_evaluation_phase
+
+    fig = demo_evaluation_phase(tmp_path, workers=2)
+    n_scenes = len(built)
+    assert len(fig["scenes"]) == n_scenes and fig["models"] == ["da-like", "ssl-like"]
+    assert fig["identical_rows"] and fig["shared_rows"] > 0
+    assert fig["shared_methods"] == [m for m in ISSUE_METHODS if m in DEMO_METHODS]
+    assert fig["issue_s"] > 0 and fig["now_s"] > 0

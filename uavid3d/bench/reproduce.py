@@ -275,7 +275,9 @@ def reproduce(data, preds, out, *, calibration_scene: str | None = None, max_fra
     and ``out/report.md`` and return the HTML's path. ``calibration_scene``: the scene ``fixed``
     and the CSF's rough scaling are calibrated on (default the first; the paper calibrates on
     UAVid Germany); ``max_frames`` per scene; ``sections``: extra (title, HTML) sections of the
-    report (the demo's QA of the built scenes); ``workers``: processes per evaluation."""
+    report (the demo's QA of the built scenes), or a function returning them, called once the
+    experiments are done (the demo's timings, its whole run included); ``workers``: processes
+    per evaluation."""
     from . import report_html
     from .report_tables import build_tables
 
@@ -291,4 +293,6 @@ def reproduce(data, preds, out, *, calibration_scene: str | None = None, max_fra
     _figures(inp, out, cals)
     tables = build_tables(out, inp)
     wall = round(time.perf_counter() - t0, 1)
+    if callable(sections):
+        sections = sections()
     return report_html.write(out, tables, inp, title=title, sections=sections or [], wall_s=wall)

@@ -9,7 +9,7 @@ __all__ = ["register", "main"]
 
 
 def register(sub) -> None:
-    from ..demo import DEMO_FRAMES, DEMO_PRESETS, DEMO_SIZE
+    from ..demo import DEMO_FRAMES, DEMO_PRESETS, DEMO_SCENES, DEMO_SIZE
 
     p = sub.add_parser(
         "demo",
@@ -26,6 +26,8 @@ def register(sub) -> None:
     p.add_argument("--size", type=parse_size, default=None, metavar="HxW",
                    help=f"frame size (default {DEMO_SIZE[0]}x{DEMO_SIZE[1]}; --quick: the preset's)")
     p.add_argument("--presets", nargs="+", default=None, help=f"presets (default {' '.join(DEMO_PRESETS)})")
+    p.add_argument("--all-scenes", action="store_true",
+                   help=f"build every scene of the presets' recipes (default: {' '.join(DEMO_SCENES)})")
     p.add_argument("--workers", type=int, default=None,
                    help="worker processes, one preset or scene each (default: the number of cores)")
     p.set_defaults(func=main)
@@ -35,5 +37,5 @@ def main(args) -> int:
     from ..demo import run_demo
 
     run_demo(args.out, quick=args.quick, seed=args.seed, frames=args.frames, size=args.size,
-             presets=args.presets, workers=args.workers)  # fmt: skip
+             presets=args.presets, workers=args.workers, all_scenes=args.all_scenes)  # fmt: skip
     return 0

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
+import json
 import logging
 import shlex
 import time
@@ -30,9 +31,18 @@ from ..errors import InputError
 from ..logs import to_stderr
 from .report import write_report
 
-__all__ = ["run_demo", "DEMO_PRESETS", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FRAMES", "DEMO_SIZE"]
+__all__ = ["run_demo", "DEMO_PRESETS", "DEMO_SCENES", "QUICK_PRESETS", "DEMO_METHODS", "DEMO_FRAMES",
+           "DEMO_SIZE"]
 
 DEMO_PRESETS = ("flat-urban", "hilly-mixed", "flat-shallow", "hilly-lake")
+# The scenes the demo builds: the one-sequence scene of each preset (every scene of the four
+# presets, 288 frames with the two-sequence merges, took 75 min on the 2-core machine while it
+# was shared; these four, 96 frames, 15.9 min on it quiet). Measured there, quiet: with
+# flat-urban-a (48 frames) in place of flat-urban-b the demo ran past 13 min with two scenes
+# still to build; at 16 frames per sequence it took 11.4 min, but flat-shallow-b's SfM came out
+# bent (GCP RMSE 35.6 m), so the frames stay 24. ``--all-scenes`` builds every scene of the
+# presets' recipes, the two-sequence merges included.
+DEMO_SCENES = ("flat-urban-b", "hilly-mixed-b", "flat-shallow-b", "hilly-lake-b")
 QUICK_PRESETS = ("tiny",)
 DEMO_MODELS = ("da-like", "ssl-like")
 # The online methods at their frame-rate configurations (bounded 64x128 CSF, under 50 ms a frame
@@ -71,21 +81,27 @@ def _log(msg: str) -> None:
     print(f"[demo {time.strftime('%H:%M:%S')}] {msg}", flush=True)
 
 
-def _synth(p: str, out: Path, seed: int, frames: int | None, size) -> dict:
-    """Synthesize one preset (unless done); returns its recipe's scenes, each with its number of
-    sequences (the scheduler starts the larger builds first). Runs in a worker process."""
+def _synth(p: str, out: Path, seed: int, frames: int | None, size, scenes=None) -> dict:
+    """Synthesize one preset (unless done): the sequences of its recipe's scenes in ``scenes``
+    (None: every scene); returns those scenes, each with its number of sequences (the scheduler
+    starts the larger builds first). Runs in a worker process."""
     from ..builder.recipe import load_recipes
     from ..synth import generate
 
     raw = out / "raw" / p
+    recipes = [r for r in load_recipes(recipes_dir() / f"{p}.yaml", inputs=raw)
+               if scenes is None or r.scene in scenes]  # fmt: skip
+    seqs = {s.name for r in recipes for s in r.sequences}
     timings: dict[str, float] = {}
-    if not (raw / "world.json").exists():
-        _log(f"synthesizing {p}")
+    world = raw / "world.json"
+    have = set(json.loads(world.read_text()).get("rendered_sequences", seqs)) if world.exists() else set()
+    if not seqs <= have:  # a resumed run that wants more scenes renders the union
+        seqs = sorted(seqs | have)
+        _log(f"synthesizing {p} ({' '.join(seqs)})")
         t0 = time.perf_counter()
-        generate(p, raw, seed=seed, frames=frames, size=size, progress=False)
+        generate(p, raw, seed=seed, frames=frames, size=size, progress=False, sequences=seqs)
         timings[f"synth {p}"] = round(time.perf_counter() - t0, 1)
-    scenes = [(r.scene, len(r.sequences)) for r in load_recipes(recipes_dir() / f"{p}.yaml", inputs=raw)]
-    return {"preset": p, "scenes": scenes, "timings": timings}
+    return {"preset": p, "scenes": [(r.scene, len(r.sequences)) for r in recipes], "timings": timings}
 
 
 def _build_scene(p: str, scene: str, out: Path, size, fusion_upsample=None) -> dict:
@@ -125,7 +141,9 @@ def _evaluate_scene(scene_dir: str, raw: str, out: str, calibrations: dict[str, 
     return {"scene": scene, "dirs": dirs, "timings": timings}
 
 
-def _pool(n: int):
+def worker_pool(n: int):
+    """A pool of ``n`` spawned worker processes that log like this one (the demo's, the
+    reproduction inputs' and the demo-evaluation benchmark's)."""
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor
 
@@ -137,13 +155,14 @@ def _pool(n: int):
 
 
 def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = None, size=None,
-             presets=None, workers: int | None = None) -> Path:  # fmt: skip
+             presets=None, workers: int | None = None, all_scenes: bool = False) -> Path:  # fmt: skip
     """Run the demo into ``out``; returns the path of the HTML report.
 
-    The presets are synthesized at ``size`` with ``frames`` per sequence (defaults
-    :data:`DEMO_SIZE` and :data:`DEMO_FRAMES`, so that the whole demo fits in 15 minutes on two
-    cores; ``--quick``: the tiny preset at its own size), built and evaluated as tasks on one
-    pool of ``workers`` processes (default the number of cores; :class:`_Run`)."""
+    The presets' :data:`DEMO_SCENES` (``all_scenes``: every scene of their recipes; a preset
+    none of whose scenes is listed: all of them) are synthesized at ``size`` with ``frames`` per
+    sequence (defaults :data:`DEMO_SIZE` and :data:`DEMO_FRAMES`; ``--quick``: the tiny preset
+    at its own size), built and evaluated as tasks on one pool of ``workers`` processes (default
+    the number of cores; :class:`_Run`)."""
     import os
 
     out = Path(out).resolve()
@@ -158,19 +177,19 @@ def run_demo(out, *, quick: bool = False, seed: int = 0, frames: int | None = No
     # 1-3. the synthetic world, the builder (from the raw inputs only), the calibration of fixed
     # (on flat-urban like the paper's Germany val) and the evaluation, as tasks on one pool
     fu = None if quick else DEMO_FUSION_UPSAMPLE
-    run = _Run(presets, out, seed, frames, size, fu, raw)
+    run = _Run(presets, out, seed, frames, size, fu, raw, None if all_scenes else DEMO_SCENES)
     run.run(n_workers)
     timings.update(run.timings)
     timings["synth + build + evaluate (one pool)"] = round(time.perf_counter() - t_start, 1)
     datasets, build_info, results = run.datasets(), run.build_info, run.results
     # 4. leaderboard and report
-    _leaderboard(out / "leaderboard", results, quick, seed, presets, frames, size)
-    timings["total"] = round(time.perf_counter() - t_start, 1)
+    _leaderboard(out / "leaderboard", results, quick, seed, presets, frames, size, all_scenes)
+    timings["before the report"] = round(time.perf_counter() - t_start, 1)
     report = write_report(out, results, datasets, build_info, timings, raw=raw, models=DEMO_MODELS,
                           calibration_preset=run.cal_preset, max_frames=DEMO_REPORT_FRAMES,
-                          workers=n_workers)  # fmt: skip
-    # The report's own paper experiments run inside write_report, after its timings table.
-    _log(f"done in {time.perf_counter() - t_start:.1f} s ({timings['total']} s before the report): {report}")
+                          workers=n_workers, t_start=t_start)  # fmt: skip
+    _log(f"done in {time.perf_counter() - t_start:.1f} s ({timings['before the report']} s before the report's "
+         f"paper experiments): {report}")
     return report
 
 
@@ -181,7 +200,7 @@ class _Run:
     calibrated), so no core idles while work is left (with a preset per worker, one long
     scene left the other core idle for minutes). Results do not depend on the order."""
 
-    def __init__(self, presets, out: Path, seed: int, frames, size, fusion_upsample, raw: dict):
+    def __init__(self, presets, out: Path, seed: int, frames, size, fusion_upsample, raw: dict, scenes=None):
         self.presets, self.out, self.raw = presets, out, raw
         self.cal_preset = CALIBRATION_PRESET if CALIBRATION_PRESET in presets else presets[0]
         self.ready: list = []
@@ -194,7 +213,8 @@ class _Run:
         self.timings: dict[str, float] = {}
         self.build_args = (out, size, fusion_upsample)
         for i, p in enumerate(presets):
-            self._push((0, 0, i), _synth, p, out, seed, frames, size)
+            mine = [sc for sc in scenes or () if sc.rsplit("-", 1)[0] == p] or None
+            self._push((0, 0, i), _synth, p, out, seed, frames, size, mine)
 
     def _push(self, prio, fn, *args) -> None:
         heapq.heappush(self.ready, (prio, next(self._seq), fn, args))
@@ -203,7 +223,7 @@ class _Run:
         from concurrent.futures import FIRST_COMPLETED, wait
 
         running: dict = {}
-        with _pool(n_workers) as pool:
+        with worker_pool(n_workers) as pool:
             while self.ready or running:
                 while self.ready and len(running) < n_workers:
                     _, _, fn, args = heapq.heappop(self.ready)
@@ -258,12 +278,13 @@ def _calibrate(cal_preset: str, out: Path, raw: dict, scene_dir: Path) -> dict[s
     return cals
 
 
-def _leaderboard(lb: Path, results: dict, quick: bool, seed: int, presets, frames, size) -> None:
+def _leaderboard(lb: Path, results: dict, quick: bool, seed: int, presets, frames, size, all_scenes) -> None:
     """An entry per model and scene, then the rendered board."""
     from ..bench import leaderboard
 
     # The command that reproduces the entries (not this process's argv: paths differ per machine).
-    cmd = ["uavid3d", "demo", *(["--quick"] if quick else []), "--seed", str(seed), "--presets", *presets]
+    cmd = ["uavid3d", "demo", *(["--quick"] if quick else []), *(["--all-scenes"] if all_scenes else []),
+           "--seed", str(seed), "--presets", *presets]  # fmt: skip
     if frames is not None:
         cmd += ["--frames", str(frames)]
     if size is not None:

@@ -9,6 +9,7 @@ from __future__ import annotations
 import html
 import json
 import shutil
+import time
 from pathlib import Path
 
 from ..bench.report_html import img
@@ -33,10 +34,12 @@ def _sections(scene_dirs, results, build_info, timings) -> list[tuple[str, str]]
 
 
 def write_report(out: Path, results, datasets, build_info, timings, *, raw: dict, models,
-                 calibration_preset: str, max_frames: int | None = None, workers: int = 1) -> Path:  # fmt: skip
+                 calibration_preset: str, max_frames: int | None = None, workers: int = 1,
+                 t_start: float | None = None) -> Path:  # fmt: skip
     """Run the reproduction on the built scenes (``datasets``: preset -> scene folders) with the
     presets' simulated predictions (``raw``: preset -> synth folder), ``max_frames`` per scene,
-    and write the report."""
+    and write the report; its timings end with the paper experiments' and, given the demo's
+    start ``t_start`` (``time.perf_counter``), the whole run's."""
     from ..bench.reproduce import reproduce
     from .synthetic import merge_predictions, merge_scenes
 
@@ -47,9 +50,16 @@ def write_report(out: Path, results, datasets, build_info, timings, *, raw: dict
     preds = merge_predictions({Path(s).name: {m: raw[p] / "predictions" / m for m in models}
                                for p, dirs in datasets.items() for s in dirs}, inputs / "pred")  # fmt: skip
     cal = next((Path(s).name for s in datasets.get(calibration_preset, [])), None)
+    t0 = time.perf_counter()
+
+    def sections():  # once the experiments are done: their time and the whole run's
+        timings["report: paper experiments"] = round(time.perf_counter() - t0, 1)
+        if t_start is not None:
+            timings["whole demo"] = round(time.perf_counter() - t_start, 1)
+        return _sections(scene_dirs, results, build_info, timings)
+
     rep = reproduce(data, preds, out / "reproduce", calibration_scene=cal, title="uavid3d demo report",
-                    sections=_sections(scene_dirs, results, build_info, timings),
-                    max_frames=max_frames, workers=workers)  # fmt: skip
+                    sections=sections, max_frames=max_frames, workers=workers)  # fmt: skip
     shutil.copyfile(rep.with_suffix(".md"), out / "report.md")
     path = out / "report.html"
     shutil.copyfile(rep, path)

@@ -79,14 +79,14 @@ def synthetic_inputs(out, presets, *, frames: int | None = REPRODUCE_FRAMES, siz
     ``out/raw`` unless there, one worker process each; return the merged dataset root and the
     prediction folders (module docstring)."""
     from ..store import read_dataset
-    from . import _pool
+    from . import worker_pool
 
     out = Path(out).resolve()
     tag = f"{frames or 'p'}f-{'x'.join(map(str, size)) if size else 'p'}-s{seed}"
     raws = {p: out / "raw" / f"{p}-{tag}" for p in presets}
     todo = [p for p in presets if not (raws[p] / "world.json").exists()]
     if todo:
-        with _pool(min(workers or os.cpu_count() or 1, len(todo))) as pool:
+        with worker_pool(min(workers or os.cpu_count() or 1, len(todo))) as pool:
             list(pool.map(_generate, todo, [raws[p] for p in todo], [seed] * len(todo),
                           [frames] * len(todo), [size] * len(todo)))  # fmt: skip
     scene_dirs, by_scene = [], {}
