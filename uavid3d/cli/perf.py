@@ -20,6 +20,10 @@ def register(sub) -> None:
     p.add_argument("names", nargs="*", help="benchmarks to run (default: all)")
     p.add_argument("--repeat", type=int, default=30, help="timed runs per figure (default 30)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    p.add_argument("--demo-evaluation", type=Path, metavar="DEMO_OUT",
+                   help="time the evaluation phase of a finished `uavid3d demo --out DEMO_OUT` with the "
+                   "demo's methods and with those it had when issue 17 was filed (same scenes, models, "
+                   "worker pool), instead of the hot paths")  # fmt: skip
     b = p.add_argument_group("build cost curve (--build)")
     b.add_argument(
         "--build", action="store_true", help="run the build cost curve instead of the hot paths"
@@ -85,6 +89,12 @@ def _build(args) -> int:
 def _main(args) -> int:
     if args.build:
         return _build(args)
+    if args.demo_evaluation is not None:
+        from ..perf.evaluation import demo_evaluation_phase
+
+        res = demo_evaluation_phase(args.demo_evaluation)
+        print(json.dumps(res, indent=2) if args.json else "\n".join(f"{k:20s} {v}" for k, v in res.items()))
+        return 0
     from ..perf import run
 
     res = run(args.names or None, repeat=args.repeat)

@@ -21,6 +21,10 @@ its finished children (``resource.RUSAGE_CHILDREN``). ``identical_rows``: the pe
 (``per_frame.csv`` without the timing column) of the methods both runs have are equal.
 ``*_method_ms``: each method's median ``recover`` time per frame in the first run of each (the
 ``now`` ones with the worker processes sharing the cores).
+
+:func:`demo_evaluation_phase` (``uavid3d perf --demo-evaluation DEMO_OUT``) times the same two
+configurations on the whole evaluation phase of a finished demo run instead: every built scene,
+both models, on the demo's pool of worker processes.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import numpy as np
 
 from .core import benchmark
 
-__all__ = ["ISSUE_METHODS", "bench_evaluation", "compare_rows"]
+__all__ = ["ISSUE_METHODS", "bench_evaluation", "compare_rows", "demo_evaluation_phase"]
 
 # The demo's methods when issue 17 was filed (camera-height: the paper's full-resolution CSF).
 ISSUE_METHODS = ("reference-lsq", "fixed", "camera-height", "tandepth", "tandepth-detrend",
@@ -181,6 +185,67 @@ def bench_evaluation(runs: int = 1, *, preset: str = "flat-urban", scene: str | 
         "cpu_ratio": round(cpu["issue"] / cpu["now"], 2),
         "shared_methods": shared, "shared_rows": n_rows, "identical_rows": bool(same),
         "issue_method_ms": _method_ms(rows_issue), "now_method_ms": _method_ms(rows_now),
+    }  # fmt: skip
+
+
+def _eval_task(scene_dir: str, pred: str, methods, out: str, cal: str, cache: str) -> tuple[str, str]:
+    from ..bench.evaluate import evaluate
+
+    evaluate(scene_dir, pred, list(methods), out, calibration=cal, gdem_cache=cache)
+    return scene_dir, out
+
+
+def demo_evaluation_phase(demo_out, *, workers: int | None = None) -> dict:
+    """The evaluation phase of a finished ``uavid3d demo`` run (``demo_out``: its built scenes,
+    both models' predictions, its calibrations and GDEM cache) in both configurations, one after
+    the other on the same machine: every (scene, model) an ``evaluate`` task on a pool of
+    ``workers`` processes (default the cores; the demo's layout), with :data:`ISSUE_METHODS`
+    (``issue``) and with :data:`uavid3d.demo.DEMO_METHODS` (``now``). Only the methods differ,
+    so the ratio is what the frame-rate configurations buy on the demo's own frames (the
+    full-resolution CSF's cost depends on the scene and the prediction: ``perf methods``)."""
+    from ..demo import DEMO_METHODS, DEMO_MODELS, worker_pool
+    from ..errors import InputError
+    from ..store import read_scene
+
+    out = Path(demo_out)
+    scenes = sorted(m.parent for m in out.glob("build/*/dataset/*/MANIFEST.json"))
+    if not scenes:
+        raise InputError(f"{out}: no built scene (build/*/dataset/*/MANIFEST.json); run uavid3d demo --out {out}")
+    tasks = []
+    for sc in scenes:
+        preset = sc.name.rsplit("-", 1)[0]
+        for model in DEMO_MODELS:
+            pred, cal = out / "raw" / preset / "predictions" / model, out / "calibration" / f"{model}.json"
+            if not pred.is_dir() or not cal.is_file():
+                raise InputError(f"{out}: {pred} or {cal} missing: not a finished demo folder")
+            tasks.append((str(sc), str(pred), str(cal), str(out / "gdem-cache" / sc.name), model))
+    n_frames = sum(len(read_scene(sc).frames) for sc in scenes) * len(DEMO_MODELS)
+    workers = workers or os.cpu_count() or 1
+    figs: dict = {}
+    with tempfile.TemporaryDirectory(prefix="uavid3d-perf-demo-eval-") as td:
+        tmp = Path(td)
+        for key, methods in (("issue", ISSUE_METHODS), ("now", tuple(DEMO_METHODS))):
+            t0, c0 = time.perf_counter(), _cpu_s()
+            with worker_pool(min(workers, len(tasks))) as pool:
+                futs = [pool.submit(_eval_task, sc, pred, methods, str(tmp / key / m / Path(sc).name), cal, cache)
+                        for sc, pred, cal, cache, m in tasks]  # fmt: skip
+                for f in futs:
+                    f.result()
+            figs[key] = (time.perf_counter() - t0, _cpu_s() - c0)
+        shared = [m for m in ISSUE_METHODS if m in DEMO_METHODS]
+        same, n_rows = True, 0
+        for sc, _, _, _, m in tasks:
+            ok, n = compare_rows(_rows(tmp / "issue" / m / Path(sc).name / "per_frame.csv"),
+                                 _rows(tmp / "now" / m / Path(sc).name / "per_frame.csv"), shared)  # fmt: skip
+            same, n_rows = same and ok, n_rows + n
+    (wi, ci), (wn, cn) = figs["issue"], figs["now"]
+    return {
+        "demo": str(out), "scenes": [sc.name for sc in scenes], "models": list(DEMO_MODELS),
+        "frame_evaluations": n_frames, "workers": workers,
+        "issue_methods": list(ISSUE_METHODS), "now_methods": list(DEMO_METHODS),
+        "issue_s": round(wi, 1), "now_s": round(wn, 1), "ratio": round(wi / wn, 2),
+        "issue_cpu_s": round(ci, 1), "now_cpu_s": round(cn, 1), "cpu_ratio": round(ci / cn, 2),
+        "shared_methods": shared, "shared_rows": n_rows, "identical_rows": bool(same),
     }  # fmt: skip
 
 
