@@ -152,3 +152,26 @@ def test_frame_scorer_equals_compute_metrics_on_the_clamped_frame(seed, dtype, l
         pred = (gt * rng.uniform(0.5, 1.6) + rng.normal(0, 2, gt.shape)).astype(dtype)
         want = compute_metrics(np.clip(pred, lo, hi), gt, min_depth=lo, max_depth=hi)
         assert scorer(pred, clip=(lo, hi)) == want
+
+
+def _textbook(p, g):
+    """The metrics written plainly (what uavid3d.metrics computes with fewer temporaries)."""
+    diff, ratio = p - g, p / g
+    thresh = np.maximum(ratio, 1.0 / ratio)
+    out = {"abs_rel": float(np.mean(np.abs(diff) / g)), "sq_rel": float(np.mean(diff**2 / g)),
+           "rmse": float(np.sqrt(np.mean(diff**2))), "log_rmse": float(np.sqrt(np.mean(np.log(ratio) ** 2)))}
+    out.update({f"delta{T}": float(np.mean(thresh < 1.25**T)) for T in (1, 2, 3)})
+    out.update({f"fine_delta{T}": float(np.mean(thresh < 1.025**T)) for T in (1, 2, 3)})
+    return out
+
+
+@settings(max_examples=80, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 5000), spread=st.floats(0.0, 0.6))
+def test_metrics_equal_the_textbook_formulas_to_the_bit(seed, n, spread):
+    rng = np.random.default_rng(seed)
+    g = rng.uniform(1.0, 200.0, n)
+    p = g * np.exp(rng.normal(0, spread, n))
+    p[: n // 7] = g[: n // 7] * 1.025  # on a threshold
+    m = compute_metrics(p, g, min_depth=0.5, max_depth=250.0)
+    want = _textbook(p, g)
+    assert {k: m[k] for k in want} == want and m["n_pixels"] == n

@@ -115,22 +115,30 @@ class FrameScorer:
 
 
 def _metrics(p: np.ndarray, g: np.ndarray, n: int) -> dict:
+    # The textbook formulas (tests/test_metrics_align.py holds them) with five temporaries
+    # instead of twelve, reused in place: the same values to the bit (elementwise operations do
+    # not depend on where they write; a mean of booleans is the count over n).
     if not (np.all(np.isfinite(p)) and np.all(p > 0)):
         raise ValueError("prediction has non-finite or non-positive depth at valid GT pixels")
     diff = p - g
     ratio = p / g
-    log_ratio = np.log(ratio)
-    thresh = np.maximum(ratio, 1.0 / ratio)
+    log2 = np.log(ratio)
+    log2 *= log2
+    thresh = np.divide(1.0, ratio)
+    np.maximum(ratio, thresh, out=thresh)  # max(p/g, g/p)
+    sq = diff * diff
+    np.abs(diff, out=diff)
+    diff /= g
     out = {
-        "abs_rel": float(np.mean(np.abs(diff) / g)),
-        "sq_rel": float(np.mean(diff**2 / g)),
-        "rmse": float(np.sqrt(np.mean(diff**2))),
-        "log_rmse": float(np.sqrt(np.mean(log_ratio**2))),
+        "abs_rel": float(np.mean(diff)),
+        "sq_rel": float(np.mean(np.divide(sq, g, out=ratio))),
+        "rmse": float(np.sqrt(np.mean(sq))),
+        "log_rmse": float(np.sqrt(np.mean(log2))),
     }
     for T in (1, 2, 3):
-        out[f"delta{T}"] = float(np.mean(thresh < 1.25**T))
+        out[f"delta{T}"] = np.count_nonzero(thresh < 1.25**T) / n
     for T in (1, 2, 3):
-        out[f"fine_delta{T}"] = float(np.mean(thresh < 1.025**T))
+        out[f"fine_delta{T}"] = np.count_nonzero(thresh < 1.025**T) / n
     out["n_pixels"] = n
     return out
 
