@@ -399,6 +399,7 @@ def test_a_subset_of_sequences_is_the_full_worlds_sequences(tmp_path, tiny):
     assert json.loads((sub / "world.json").read_text())["rendered_sequences"] == ["seq3"]
     with pytest.raises(InputError, match="seq9"):
         generate("tiny", tmp_path / "x", seed=SEED, progress=False, sequences=["seq9"])
+    assert not (tmp_path / "x").exists()  # refused before anything is written
 
 # -- units ---------------------------------------------------------------------------------------
 @settings(max_examples=40, deadline=None)

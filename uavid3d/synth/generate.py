@@ -85,11 +85,12 @@ def generate(
     t_start = time.perf_counter()
     tm = timings if timings is not None else {}
     p = _with_distortion(get_preset(preset).with_overrides(frames=frames, size=size), distortion)
+    keep = _kept(p, sequences)  # before anything is written
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
 
     t0 = time.perf_counter()
-    run = _world_and_flights(p, seed, out, sequences)
+    run = _world_and_flights(p, seed, out, keep)
     tm["world_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     scans, lidar_files = _write_lidar(run)
@@ -150,14 +151,18 @@ def _with_distortion(p: Preset, distortion) -> Preset:
     return replace(p, camera=replace(p.camera, distortion=dist))
 
 
-def _world_and_flights(p: Preset, seed: int, out: Path, sequences=None) -> _Run:
-    """The world, the camera, every sequence's poses and the GCP targets (which need them:
-    all of them, so that the targets do not depend on which sequences are rendered)."""
+def _kept(p: Preset, sequences) -> tuple[str, ...]:
     names = [s.name for s in p.sequences]
     keep = tuple(names if sequences is None else sequences)
     unknown = sorted(set(keep) - set(names))
     if unknown or not keep:
         raise InputError(f"--sequences: preset {p.name!r} has sequences {names}, not {unknown or list(keep)}")
+    return keep
+
+
+def _world_and_flights(p: Preset, seed: int, out: Path, keep: tuple[str, ...]) -> _Run:
+    """The world, the camera, every sequence's poses and the GCP targets (which need them:
+    all of them, so that the targets do not depend on which sequences are rendered)."""
     world = build_world(p, seed)
     cam = make_camera(p.camera)
     trajs = {s.name: camera_poses(world, s) for s in p.sequences}
