@@ -16,7 +16,7 @@ PACKAGE_DIR = Path(__file__).resolve().parents[1] / "uavid3d"
 # Group of each top-level module or sub-package (docs/architecture.md, "Layers").
 GROUPS = {
     **dict.fromkeys(("errors", "versions", "camera", "project", "metrics", "align", "store",
-                        "records", "logs", "allocator"), "core"),
+                        "records", "logs"), "core"),
     **{g: g for g in ("geo", "ground", "mvs", "builder", "scaling", "data", "models", "bench",
                       "synth", "perf", "demo", "cli")},
     "__main__": "cli",

@@ -19,7 +19,8 @@ layout of the paper's Table I, also printed) and ``error_maps/`` (AbsRel maps of
 
 Predictions: ``PRED_DIR/<frame_id>.npy`` or ``PRED_DIR/<scene>/<frame_id>.npy`` (float32, any
 size); their kind (``relative-disparity`` by default) from ``--pred-kind`` or a
-``prediction.json``/``model.json``/``meta.json`` in PRED_DIR with a ``kind`` key."""
+``prediction.json``/``model.json``/``meta.json`` in PRED_DIR with a ``kind`` key.
+"""
 
 from __future__ import annotations
 
@@ -366,11 +367,9 @@ def evaluate(data, pred, methods: list[str], out, *, calibration=None, scenes=No
     of a GeoTIFF GDEM's preparation (default the paper's 0.05 pts/m^2; Table V varies it).
     ``workers`` > 1 scores the frames on that many processes
     (:mod:`uavid3d.bench.evaluate_workers`), with the outputs of one worker (timings aside)."""
-    from ..allocator import keep_freed_memory
     from ..scaling import load_calibration
     from ..store import atomic_write_bytes, atomic_write_json
 
-    keep_freed_memory()  # per-frame temporaries reuse the heap instead of page-faulting
     if agl_source not in ("frames", "gdem"):
         raise InputError(f"agl source must be 'frames' or 'gdem', got {agl_source!r}")
     if not methods:

@@ -91,12 +91,10 @@ def _scene(data: str, scene_id: str):
 
 
 def _run_chunk(c: _Chunk) -> _ChunkResult:
-    from ..allocator import keep_freed_memory
     from ..geo.tiles import TileStore
     from ..metrics import resize_prediction
     from .evaluate import FrameItem, Predictions, _Run, _score_frame
 
-    keep_freed_memory()
     sc = _scene(c.data, c.scene_id)
     recs = {r.frame_id: r for r in sc.frames}
     preds = Predictions(c.pred, kind=c.kind)

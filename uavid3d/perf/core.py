@@ -82,9 +82,6 @@ def run(names: list[str] | None = None, repeat: int = 30) -> dict[str, dict]:
         from ..errors import InputError
 
         raise InputError(f"unknown benchmark(s) {sorted(unknown)}; known: {sorted(_BENCHMARKS)}")
-    from ..allocator import keep_freed_memory
-
-    keep_freed_memory()  # as in the processes that score frames (both sides of every ratio)
     limiter = _pin_one_core()
     try:
         return {n: _BENCHMARKS[n](repeat) for n in (names or list(_BENCHMARKS))}
