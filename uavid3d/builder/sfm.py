@@ -229,6 +229,13 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
             opts = pycolmap.GlobalPipelineOptions()
             opts.num_threads = int(conf["mapper_threads"])
             opts.random_seed = int(conf["seed"])
+            # The mapper's own options default to all cores and a seed from the clock (-1): the
+            # global positioning starts from random positions, so an unseeded run can (rarely)
+            # land in another optimum; seeded and on the pipeline's threads, a rerun is exact.
+            opts.mapper.num_threads = int(conf["mapper_threads"])
+            opts.mapper.random_seed = int(conf["seed"])
+            opts.mapper.global_positioning.random_seed = int(conf["seed"])
+            opts.mapper.retriangulation.random_seed = int(conf["seed"])
             opts.min_num_matches = int(conf["min_num_inliers"])
             opts.mapper.global_positioning.use_gpu = False
             opts.mapper.bundle_adjustment.ceres.use_gpu = False
