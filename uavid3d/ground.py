@@ -367,7 +367,7 @@ def _cloth_nodes(span, res) -> float:
 def _budget_resolution(span, p: CSFParams) -> float:
     """The cloth resolution: ``p.cloth_resolution``, or, where that cloth would have more nodes
     than ``cloth_budget`` (at least 36), a coarser one: times the square root of the node ratio,
-    then 2 % steps until the cloth fits."""
+    then 2 % steps until the cloth fits and no 2 % finer one does."""
     res = float(p.cloth_resolution)
     if not p.cloth_budget or _cloth_nodes(span, res) <= p.cloth_budget:
         return res
@@ -375,6 +375,10 @@ def _budget_resolution(span, p: CSFParams) -> float:
     res *= max(1.0, float(np.sqrt(_cloth_nodes(span, res) / budget)))
     while _cloth_nodes(span, res) > budget:
         res *= 1.02
+    # The node count is a step function (floor): the square-root jump can land well past the
+    # finest cloth that fits (e.g. a 1.5 m wide strip losing its one row), so step back.
+    while res / 1.02 > p.cloth_resolution and _cloth_nodes(span, res / 1.02) <= budget:
+        res /= 1.02
     return res
 
 
