@@ -256,3 +256,29 @@ def test_camera_height_fit_is_least_squares_on_its_ground_in_range(tmp_path):
         s, t = lsq_scale_shift(rel, hs, mask)
         assert r.ok and r.fallback is None and r.n_anchors == int(mask.sum()) > 1000
         assert (r.scale, r.shift) == (s, t)
+
+
+# -- the protocol's disparity -> depth policy ----------------------------------------------------
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+from hypothesis.extra import numpy as hnp  # noqa: E402
+
+from uavid3d.scaling import aligned_to_depth  # noqa: E402
+
+
+@settings(max_examples=200, deadline=None)
+@given(d=hnp.arrays(np.float32, st.integers(1, 64),
+                    elements=st.floats(width=32, allow_nan=True, allow_infinity=True,
+                                       allow_subnormal=True)),
+       max_depth=st.floats(1.0, 1e4))
+def test_aligned_to_depth_float32_is_the_float64_policy(d, max_depth):
+    """A float32 disparity is inverted in float32: bit for bit what the float64 policy
+    (1 / d rounded to float32 where d > 0, else max_depth) gives, subnormals and NaN included."""
+    got = aligned_to_depth(d, max_depth)
+    d64 = d.astype(np.float64)
+    with np.errstate(divide="ignore", over="ignore"):
+        want = np.where(d64 > 0, 1.0 / np.where(d64 > 0, d64, 1.0), max_depth).astype(np.float32)
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
+    # and the float64 input path gives the same
+    np.testing.assert_array_equal(aligned_to_depth(d64, max_depth).view(np.uint32), want.view(np.uint32))

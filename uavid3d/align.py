@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["median_scale", "lsq_scale_shift", "robust_scale_shift", "DegenerateFitError"]
+__all__ = ["median_scale", "lsq_scale_shift", "robust_scale_shift", "lsq_pairs", "robust_pairs",
+           "DegenerateFitError"]
 
 
 class DegenerateFitError(ValueError):
@@ -44,18 +45,25 @@ def median_scale(pred_depth, gt_depth, mask=None) -> float:
     return float(np.median(g[keep]) / np.median(p[keep]))
 
 
-def _solve(x, y, w):
-    """Weighted closed form of min sum w (s x + t - y)^2 (normal equations, centred)."""
-    sw = w.sum()
-    if sw <= 0:
-        raise DegenerateFitError("all weights are zero")
-    mx, my = (w * x).sum() / sw, (w * y).sum() / sw
+def _solve(x, y, w=None):
+    """Weighted closed form of min sum w (s x + t - y)^2 (normal equations, centred).
+    ``w=None``: unit weights, without multiplying by them (1.0 * v == v and a sum of n ones is
+    n exactly, so the result is bit-identical to ``w = ones``)."""
+    if w is None:
+        sw = float(x.size)
+        mx, my = x.sum() / sw, y.sum() / sw
+    else:
+        sw = w.sum()
+        if sw <= 0:
+            raise DegenerateFitError("all weights are zero")
+        mx, my = (w * x).sum() / sw, (w * y).sum() / sw
     dx, dy = x - mx, y - my
-    sxx = (w * dx * dx).sum()
+    wdx = dx if w is None else w * dx
+    sxx = (wdx * dx).sum()
     # Degenerate when x is (numerically) constant: s is then undetermined.
     if sxx <= 1e-12 * max(sw * mx * mx, 1e-300) or sxx == 0:
         raise DegenerateFitError("x is constant over the selected points: scale is undetermined")
-    s = (w * dx * dy).sum() / sxx
+    s = (wdx * dy).sum() / sxx
     return float(s), float(my - s * mx)
 
 
@@ -64,10 +72,15 @@ def lsq_scale_shift(pred, target, mask=None) -> tuple[float, float]:
 
     Raises :class:`DegenerateFitError` with fewer than 2 points or a constant ``pred``.
     """
-    x, y = _pairs(pred, target, mask)
+    return lsq_pairs(*_pairs(pred, target, mask))
+
+
+def lsq_pairs(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
+    """:func:`lsq_scale_shift` on pairs already selected: 1D float64, finite (what
+    ``_pairs`` gives), for callers that selected them anyway."""
     if x.size < 2:
         raise DegenerateFitError(f"least squares needs at least 2 points, got {x.size}")
-    return _solve(x, y, np.ones_like(x))
+    return _solve(x, y)
 
 
 def robust_scale_shift(
@@ -79,13 +92,18 @@ def robust_scale_shift(
     1.345 (Huber) and 4.685 (Tukey), the 95 %-efficiency values. Starts from the least-squares
     solution; stops when (s, t) change by less than 1e-10 relative.
     """
-    x, y = _pairs(pred, target, mask)
+    return robust_pairs(*_pairs(pred, target, mask), loss=loss, c=c, iters=iters)
+
+
+def robust_pairs(x: np.ndarray, y: np.ndarray, *, loss: str = "huber", c: float | None = None,
+                 iters: int = 20) -> tuple[float, float]:  # fmt: skip
+    """:func:`robust_scale_shift` on pairs already selected (as :func:`lsq_pairs`)."""
     if x.size < 2:
         raise DegenerateFitError(f"robust fit needs at least 2 points, got {x.size}")
     if loss not in ("huber", "tukey"):
         raise ValueError(f"loss must be 'huber' or 'tukey', got {loss!r}")
     c = c if c is not None else (1.345 if loss == "huber" else 4.685)
-    s, t = _solve(x, y, np.ones_like(x))
+    s, t = _solve(x, y)
     for _ in range(iters):
         r = y - (s * x + t)
         # MAD about zero, not about the median: a biased start would otherwise give every

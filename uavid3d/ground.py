@@ -91,8 +91,13 @@ def flat_ground_disparity(camera: Camera, cam_from_world, agl: float, rows: slic
     u = (np.arange(camera.width) + 0.5 - camera.cx) / camera.fx
     v = (np.arange(camera.height)[rows if rows is not None else slice(None)] + 0.5
          - camera.cy) / camera.fy  # fmt: skip
-    down = -(up[0] * u[None, :] + up[1] * v[:, None] + up[2])
-    return np.maximum(down, 0.0) / float(agl)
+    # In place: the same operations in the same order as -(a u + b v + c), one array not five.
+    h = up[0] * u[None, :] + up[1] * v[:, None]
+    h += up[2]
+    np.negative(h, out=h)
+    np.maximum(h, 0.0, out=h)
+    h /= float(agl)
+    return h
 
 
 @dataclass(frozen=True)

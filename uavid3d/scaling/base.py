@@ -145,11 +145,17 @@ def frame_disparity(rel, frame: Frame) -> np.ndarray:
 
 def aligned_to_depth(disp, max_depth: float) -> np.ndarray:
     """Metric depth from an aligned disparity with the protocol's policy: <= 0 or non-finite
-    becomes ``1 / max_depth`` (so depth = max_depth). float32."""
-    d = np.asarray(disp, np.float64)
+    becomes ``1 / max_depth`` (so depth = max_depth). float32.
+
+    A float32 disparity is inverted in float32: IEEE division rounds correctly, and rounding a
+    float64 quotient to float32 gives the same correctly rounded value (53 >= 2 x 24 + 2 bits),
+    so this is bit-identical to the float64 path without converting every pixel."""
+    d = np.asarray(disp)
+    if d.dtype != np.float32:
+        d = d.astype(np.float64, copy=False)
     ok = d > 0  # False for NaN too
     out = np.full(d.shape, np.float32(max_depth), np.float32)
-    np.divide(1.0, d, out=out, where=ok, casting="unsafe")
+    np.divide(d.dtype.type(1), d, out=out, where=ok, casting="unsafe")
     return out
 
 

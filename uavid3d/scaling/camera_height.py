@@ -96,7 +96,8 @@ class CameraHeight(Fallback, Method):
             return self._fallback_result(rel, frame, f"ground segmentation failed: {e}")
         # The anchors first, then the range test and the fit on them alone: the same values
         # in the same order as on the full arrays, without converting every pixel.
-        idx = np.flatnonzero(g & (hstar > 0))
+        g &= hstar > 0  # ground() returns a fresh mask
+        idx = np.flatnonzero(g)
         xa, ha = np.ravel(x)[idx], hstar.ravel()[idx]
         try:
             s, t, n = fit(xa, ha, in_range(1.0 / ha, frame.depth_range), min_points=self.min_pixels)

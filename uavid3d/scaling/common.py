@@ -9,7 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..align import DegenerateFitError, lsq_scale_shift, robust_scale_shift
+from ..align import DegenerateFitError, lsq_pairs, robust_pairs
 from ..ground import CSFParams, GroundError, GroundResult, csf_ground_mask
 from . import base
 from .base import Calibration, Frame
@@ -87,15 +87,17 @@ def fit(x, y, mask, *, robust: str | None = None, min_points: int = 2) -> tuple[
     """(s, t, n) with ``s * x + t ~ y`` on ``mask``; ``robust`` = None (least squares, paper
     Eq. 4), "huber" or "tukey". Raises :class:`FitError` unless s > 0 (a disparity fit with a
     non-positive scale inverts near and far)."""
+    x, y = np.asarray(x), np.asarray(y)
+    if x.shape != y.shape:
+        raise ValueError(f"shapes differ: {x.shape} vs {y.shape}")
     m = np.asarray(mask, bool) & np.isfinite(x) & np.isfinite(y)
     n = int(np.count_nonzero(m))
     if n < max(min_points, 2):
         raise FitError(f"{n} anchors, need {max(min_points, 2)}")
+    # The pairs selected once, then converted (the values lsq_scale_shift would select).
+    xs, ys = x[m].astype(np.float64, copy=False), y[m].astype(np.float64, copy=False)
     try:
-        if robust:
-            s, t = robust_scale_shift(x, y, m, loss=robust)
-        else:
-            s, t = lsq_scale_shift(x, y, m)
+        s, t = robust_pairs(xs, ys, loss=robust) if robust else lsq_pairs(xs, ys)
     except DegenerateFitError as e:
         raise FitError(str(e)) from None
     if not (np.isfinite(s) and np.isfinite(t) and s > 0):
