@@ -134,12 +134,14 @@ def test_robust_fit_ignores_outliers(loss):
 
 
 @settings(max_examples=60, deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), dtype=st.sampled_from([np.float32, np.float64]),
-       lo=st.floats(0.5, 40.0), span=st.floats(0.1, 120.0))  # fmt: skip
-def test_frame_scorer_equals_compute_metrics_on_the_clamped_frame(seed, dtype, lo, span):
-    """The evaluation scores a frame's methods with one FrameScorer: the same figures, to the
-    bit, as compute_metrics on the whole clamped frame (bounds not representable in float32
-    included: the clamp happens in the prediction's own dtype either way)."""
+@given(seed=st.integers(0, 2**31 - 1), dtypes=st.lists(st.sampled_from([np.float16, np.float32, np.float64]),
+                                                      min_size=1, max_size=4),
+       lo=st.floats(0.5, 40.0), span=st.floats(0.1, 120.0), transposed=st.booleans())  # fmt: skip
+def test_frame_scorer_equals_compute_metrics_on_the_clamped_frame(seed, dtypes, lo, span, transposed):
+    """The evaluation scores a frame's methods with one FrameScorer (its work arrays reused from
+    score to score, whatever the predictions' dtypes and layouts): the same figures, to the bit,
+    as compute_metrics on the whole clamped frame and as the textbook formulas (bounds not
+    representable in float32 included: the clamp happens in the prediction's own dtype)."""
     from uavid3d.metrics import FrameScorer
 
     rng = np.random.default_rng(seed)
@@ -147,11 +149,18 @@ def test_frame_scorer_equals_compute_metrics_on_the_clamped_frame(seed, dtype, l
     gt = rng.uniform(0, hi * 1.3, (24, 40))
     gt[rng.random(gt.shape) < 0.2] = 0  # no label
     gt[0, 0] = (lo + hi) / 2  # at least one valid pixel
+    if transposed:  # a non-contiguous GT and predictions
+        gt = np.ascontiguousarray(gt.T).T
+    valid = (gt > 0) & (gt >= lo) & (gt <= hi)
     scorer = FrameScorer(gt, min_depth=lo, max_depth=hi)
-    for _ in range(3):
+    for dtype in dtypes * 2:
         pred = (gt * rng.uniform(0.5, 1.6) + rng.normal(0, 2, gt.shape)).astype(dtype)
-        want = compute_metrics(np.clip(pred, lo, hi), gt, min_depth=lo, max_depth=hi)
-        assert scorer(pred, clip=(lo, hi)) == want
+        pred = np.ascontiguousarray(pred.T).T if transposed else pred
+        clamped = np.clip(pred, lo, hi)
+        want = compute_metrics(clamped, gt, min_depth=lo, max_depth=hi)
+        got = scorer(pred, clip=(lo, hi))
+        assert got == want
+        assert {k: got[k] for k in METRIC_KEYS} == _textbook(clamped[valid].astype(np.float64), gt[valid])
 
 
 def _textbook(p, g):

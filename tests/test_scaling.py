@@ -282,3 +282,29 @@ def test_aligned_to_depth_float32_is_the_float64_policy(d, max_depth):
     np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32))
     # and the float64 input path gives the same
     np.testing.assert_array_equal(aligned_to_depth(d64, max_depth).view(np.uint32), want.view(np.uint32))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), holes=st.floats(0.0, 0.5), lo=st.floats(0.0, 40.0))
+def test_reference_methods_fit_the_valid_pixels_of_the_whole_frame(seed, holes, lo):
+    """reference-lsq / -median gather the frame's valid GT pixels once (shared with the scorer):
+    the same (s, t, n) as the fits on the whole frames with the valid mask, to the bit."""
+    from uavid3d.align import lsq_scale_shift, median_scale
+    from uavid3d.metrics import valid_mask
+
+    rng = np.random.default_rng(seed)
+    gt = rng.uniform(5.0, 200.0, (CAM.height, CAM.width))
+    gt[rng.random(gt.shape) < holes] = 0.0
+    gt[rng.random(gt.shape) < 0.01] = np.nan
+    rel = (rng.uniform(0.5, 2.0) / np.where(gt > 0, gt, 50.0) + rng.normal(0, 1e-3, gt.shape)).astype(np.float32)
+    rel[rng.random(gt.shape) < 0.02] = np.nan
+    rng_ = (lo, lo + 110.0)
+    fr = Frame(CAM, view(), agl=45.0, depth_range=rng_, gt_depth=gt, kind="relative-disparity")
+    m = valid_mask(gt, min_depth=rng_[0], max_depth=rng_[1])
+    y = np.where(m, 1.0 / np.where(m, gt, 1.0), np.nan)
+    r = get_method("reference-lsq").recover(rel, fr)
+    assert (r.scale, r.shift, r.n_anchors) == (*lsq_scale_shift(rel, y, m), int(np.count_nonzero(m & np.isfinite(rel))))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        pred = np.where(np.isfinite(rel) & (rel > 0), 1.0 / rel, np.nan)
+    r = get_method("reference-median").recover(rel, fr)
+    assert (r.scale, r.n_anchors) == (median_scale(pred, gt, m), int(np.count_nonzero(m & np.isfinite(pred))))

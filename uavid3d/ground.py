@@ -27,10 +27,9 @@ back to full size (nearest); removing the terrain's trend before CSF (``detrend`
 cloud's extent would need more, with few iterations of a larger time step; in both), since
 CSF's cost is cloth nodes x iterations, and both grow with the view's extent and with a poor
 prediction (a stretched cloud, a cloth that never settles). Always, and not in the paper: far
-points (sky, horizon) and outliers that would inflate CSF's bounding box -- and with it the
-cloth it allocates -- are dropped first;
-stdout of the C++ code is silenced at the file-descriptor level; CSF runs on one OpenMP thread,
-which makes it deterministic; ``cloth_nodes.txt`` is never written.
+points (sky, horizon) and outliers that would inflate CSF's bounding box (and its cloth) are
+dropped first; the C++ code's stdout is silenced at the file-descriptor level; CSF runs on one
+OpenMP thread, which makes it deterministic; ``cloth_nodes.txt`` is never written.
 """
 
 from __future__ import annotations
@@ -83,8 +82,7 @@ def flat_ground_disparity(camera: Camera, cam_from_world, agl: float, rows: slic
     roll only, not on heading). The ray meets the plane at z-depth ``agl / (-up . r)``, so
     ``h* = max(0, -up . r) / agl``: 0 marks rays at or above the horizon (no ground).
 
-    Returns (H, W) float64 (only the rows ``rows`` when given).
-    """
+    Returns (H, W) float64 (only the rows ``rows`` when given)."""
     if not (np.isfinite(agl) and agl > 0):
         raise GroundError(f"AGL must be a positive height, got {agl}")
     up = up_in_camera(cam_from_world)
@@ -94,10 +92,8 @@ def flat_ground_disparity(camera: Camera, cam_from_world, agl: float, rows: slic
     # In place: the same operations in the same order as -(a u + b v + c), one array not five.
     h = up[0] * u[None, :] + up[1] * v[:, None]
     h += up[2]
-    np.negative(h, out=h)
-    np.maximum(h, 0.0, out=h)
-    h /= float(agl)
-    return h
+    np.maximum(np.negative(h, out=h), 0.0, out=h)
+    return np.divide(h, float(agl), out=h)
 
 
 @dataclass(frozen=True)
@@ -130,8 +126,8 @@ class CSFParams:
         cloth_budget: at most this many cloth nodes: a cloud whose extent would need more
             (a shallow view, the far values of a poor prediction) gets a coarser cloth instead
             (:func:`_budget_resolution`; the resolution used is ``info["cloth_resolution"]``).
-            With ``iterations`` it bounds CSF's cost (nodes x iterations) whatever the cloud.
-            None (default, the paper) = the cloth the cloud's extent gives.
+            With ``iterations`` it bounds CSF's cost (nodes x iterations) whatever the cloud;
+            None (default, the paper): the cloth the cloud's extent gives.
     """
 
     cloth_resolution: float = 1.5
@@ -160,8 +156,7 @@ class CSFParams:
 # iterations, with a time step of 1.0 so that the cloth settles within them. Measured on the
 # synthetic presets at 512x1024 (docs/protocol.md, "The bounded CSF of the 64x128 variants"):
 # the unbounded cloth reaches 61k nodes on a shallow view with a poor prediction (up to 1.5 s
-# per frame, 500 iterations without settling); the bounded one 9-17 ms of CSF per frame on the
-# views of ``uavid3d perf methods``.
+# a frame, 500 iterations without settling), the bounded one at most 6144 (``perf methods``).
 _BOUNDED = {"time_step": 1.0, "iterations": 30, "cloth_budget": 6144}
 CSF_FAST = CSFParams(size=(64, 128), **_BOUNDED)
 CSF_DETREND = CSFParams(size=(64, 128), detrend="quadratic", **_BOUNDED)
@@ -380,8 +375,7 @@ def _budget_resolution(span, p: CSFParams) -> float:
     res *= max(1.0, float(np.sqrt(_cloth_nodes(span, res) / budget)))
     while _cloth_nodes(span, res) > budget:
         res *= 1.02
-    # The node count is a step function (floor): the square-root jump can land well past the
-    # finest cloth that fits (e.g. a 1.5 m wide strip losing its one row), so step back.
+    # The node count is a step function (floor): the square-root jump can overshoot; step back.
     while res / 1.02 > p.cloth_resolution and _cloth_nodes(span, res / 1.02) <= budget:
         res /= 1.02
     return res

@@ -18,11 +18,12 @@ optional mask:
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["METRIC_KEYS", "LOWER_IS_BETTER", "compute_metrics", "FrameScorer", "aggregate", "valid_mask",
-           "resize_prediction"]  # fmt: skip
+__all__ = ["METRIC_KEYS", "LOWER_IS_BETTER", "compute_metrics", "FrameScorer", "ValidGT", "aggregate",
+           "valid_gt", "valid_mask", "resize_prediction"]  # fmt: skip
 
 METRIC_KEYS = (
     "abs_rel",
@@ -77,56 +78,116 @@ def compute_metrics(pred, gt, *, min_depth: float, max_depth: float, mask=None) 
     return FrameScorer(g, min_depth=min_depth, max_depth=max_depth, mask=mask)(p)
 
 
+@dataclass(frozen=True)
+class ValidGT:
+    """A GT frame's valid pixels (:func:`valid_mask`): flat indices in C order and their GT
+    values in float64, found once per frame for the scorer and the ``reference-*`` methods."""
+
+    shape: tuple
+    idx: np.ndarray
+    g: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return int(self.idx.size)
+
+
+def valid_gt(gt, *, min_depth: float, max_depth: float, mask=None) -> ValidGT:
+    """:class:`ValidGT` of ``gt`` (the pixels and values ``gt[valid_mask(...)]`` selects)."""
+    g = np.asarray(gt, dtype=np.float64)
+    idx = np.flatnonzero(valid_mask(g, min_depth=min_depth, max_depth=max_depth, mask=mask))
+    return ValidGT(g.shape, idx, g.reshape(-1)[idx])
+
+
 class FrameScorer:
     """:func:`compute_metrics` of one GT frame for many predictions: the valid pixels and their
     GT values are found once, at the first score (the evaluation scores every frame with every
     method; the mask and the float64 copies of whole frames were half the cost of a score, and
-    a frame no method scales is never scored). Same arithmetic on the same values as
-    :func:`compute_metrics`, so the same figures to the bit."""
+    a frame no method scales is never scored), or given (:meth:`of`). Same arithmetic on the
+    same values as :func:`compute_metrics`, so the same figures to the bit."""
 
     def __init__(self, gt, *, min_depth: float, max_depth: float, mask=None):
         if not (0 <= min_depth < max_depth):
             raise ValueError(f"need 0 <= min_depth < max_depth, got {min_depth}, {max_depth}")
         self._args = (gt, min_depth, max_depth, mask)
-        self.g = None
+        self.valid: ValidGT | None = None
+        self._work = None
 
-    def _prepare(self) -> None:
-        gt, lo, hi, mask = self._args
-        g = np.asarray(gt, dtype=np.float64)
-        self.shape = g.shape
-        self.mask = valid_mask(g, min_depth=lo, max_depth=hi, mask=mask)
-        self.n = int(np.count_nonzero(self.mask))
-        if self.n == 0:
-            raise ValueError(f"no valid GT pixel in [{lo}, {hi}] m: the frame cannot be scored")
-        self.g = g[self.mask]
+    @classmethod
+    def of(cls, valid: ValidGT) -> FrameScorer:
+        """A scorer of the frame whose valid pixels are ``valid``."""
+        self = cls.__new__(cls)
+        self._args, self._work = None, None
+        self._set(valid)
+        return self
+
+    def _set(self, valid: ValidGT) -> None:
+        if valid.n == 0:
+            raise ValueError("no valid GT pixel in the depth range: the frame cannot be scored")
+        self.valid = valid
 
     def __call__(self, pred, *, clip: tuple[float, float] | None = None) -> dict:
         """Metrics of ``pred`` (``clip``: clamped to (lo, hi) first, in its own dtype, as
         ``np.clip`` of the whole frame would)."""
-        if self.g is None:
-            self._prepare()
+        if self.valid is None:
+            gt, lo, hi, mask = self._args
+            v = valid_gt(gt, min_depth=lo, max_depth=hi, mask=mask)
+            if v.n == 0:
+                raise ValueError(f"no valid GT pixel in [{lo}, {hi}] m: the frame cannot be scored")
+            self._set(v)
+        v = self.valid
         p = np.asarray(pred)
-        if p.shape != self.shape:
-            raise ValueError(f"prediction shape {p.shape} does not match GT shape {self.shape}")
-        p = p[self.mask]
+        if p.shape != v.shape:
+            raise ValueError(f"prediction shape {p.shape} does not match GT shape {v.shape}")
+        if self._work is None:
+            # Work arrays for every score of this frame. NumPy's frame-sized temporaries are
+            # fresh pages each time (glibc gives large blocks back to the system on free): a
+            # page fault per 4 KiB was half the cost of a score, and a boolean-mask gather
+            # costs 6x a gather by index into an existing array.
+            self._work = _Work(v.n)
+        w = self._work
+        p = w.gather(p, v.idx)  # our own copy of the valid pixels, in the prediction's dtype
         if clip is not None:
-            p = np.clip(p, clip[0], clip[1])
-        return _metrics(p.astype(np.float64, copy=False), self.g, self.n)
+            np.clip(p, clip[0], clip[1], out=p)
+        if p.dtype != np.float64:
+            np.copyto(w.p, p)  # exact: every float32 is a float64
+            p = w.p
+        return _metrics(p, v.g, v.n, w)
 
 
-def _metrics(p: np.ndarray, g: np.ndarray, n: int) -> dict:
-    # The textbook formulas (tests/test_metrics_align.py holds them) with five temporaries
-    # instead of twelve, reused in place: the same values to the bit (elementwise operations do
-    # not depend on where they write; a mean of booleans is the count over n).
-    if not (np.all(np.isfinite(p)) and np.all(p > 0)):
+class _Work:
+    """The float64 and boolean work arrays of :func:`_metrics` for ``n`` pixels: separate
+    arrays, not rows of one, so each starts where a fresh array would and reductions see the
+    alignment they saw before."""
+
+    def __init__(self, n: int):
+        self.p, self.diff, self.ratio, self.log2, self.thresh, self.sq = (np.empty(n) for _ in range(6))
+        self.test = np.empty(n, bool)
+        self._own: dict = {}  # dtype -> gather buffer (float64 gathers into ``p``)
+
+    def gather(self, pred: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """``pred.ravel()[idx]`` into this frame's buffer of ``pred``'s dtype."""
+        dt = pred.dtype
+        buf = self.p if dt == np.float64 else self._own.get(dt)
+        if buf is None:
+            buf = self._own[dt] = np.empty(idx.size, dt)
+        return np.take(pred.reshape(-1), idx, out=buf, mode="clip")  # idx is in range: no clip
+
+
+def _metrics(p: np.ndarray, g: np.ndarray, n: int, w: _Work | None = None) -> dict:
+    # The textbook formulas (tests/test_metrics_align.py holds them) computed into work arrays
+    # (``w``, reused across the scores of a frame): the same values to the bit (elementwise
+    # operations do not depend on where they write; a mean of booleans is the count over n).
+    w = w if w is not None else _Work(n)
+    if not (np.isfinite(p, out=w.test).all() and np.greater(p, 0, out=w.test).all()):
         raise ValueError("prediction has non-finite or non-positive depth at valid GT pixels")
-    diff = p - g
-    ratio = p / g
-    log2 = np.log(ratio)
+    diff = np.subtract(p, g, out=w.diff)
+    ratio = np.divide(p, g, out=w.ratio)
+    log2 = np.log(ratio, out=w.log2)
     log2 *= log2
-    thresh = np.divide(1.0, ratio)
+    thresh = np.divide(1.0, ratio, out=w.thresh)
     np.maximum(ratio, thresh, out=thresh)  # max(p/g, g/p)
-    sq = diff * diff
+    sq = np.multiply(diff, diff, out=w.sq)
     np.abs(diff, out=diff)
     diff /= g
     out = {
@@ -136,9 +197,9 @@ def _metrics(p: np.ndarray, g: np.ndarray, n: int) -> dict:
         "log_rmse": float(np.sqrt(np.mean(log2))),
     }
     for T in (1, 2, 3):
-        out[f"delta{T}"] = np.count_nonzero(thresh < 1.25**T) / n
+        out[f"delta{T}"] = np.count_nonzero(np.less(thresh, 1.25**T, out=w.test)) / n
     for T in (1, 2, 3):
-        out[f"fine_delta{T}"] = np.count_nonzero(thresh < 1.025**T) / n
+        out[f"fine_delta{T}"] = np.count_nonzero(np.less(thresh, 1.025**T, out=w.test)) / n
     out["n_pixels"] = n
     return out
 

@@ -245,21 +245,22 @@ def _start_scene(run: _Run, sc, built, *, need_tiles: bool, gdem_cache, progress
 def _score_frame(run: _Run, item: FrameItem, built, *, kind: str, agl_source: str) -> None:
     """Every method on one frame: a per-frame row each, and its first error maps."""
     from ..metrics import FrameScorer
-    from ..scaling import Frame
+    from ..scaling.base import Frame, frame_valid_gt
     from .evaluate_workers import FrameTiles
 
     sc, rec = item.scene, item.record
     tiles = run.tiles.get(sc.scene_id)
     lo, hi = sc.meta.depth_range
-    if not np.any((item.gt >= lo) & (item.gt <= hi)):
-        run.n_no_gt += 1
-        return
     agl = rec.agl_m if agl_source == "frames" else float("nan")
     frame = Frame(rec.camera, rec.cam_from_world, agl=agl, depth_range=(lo, hi),
                   gt_depth=item.gt, tiles=FrameTiles(tiles) if tiles is not None else None, frame_id=rec.frame_id,
                   sequence=rec.sequence, index=rec.index, kind=kind, views=sc,
                   semantic=sc.load_semantic(rec.frame_id))  # fmt: skip
-    score = FrameScorer(item.gt, min_depth=lo, max_depth=hi)  # valid pixels found once per frame
+    valid = frame_valid_gt(frame)  # once per frame, for the scorer and the reference-* methods
+    if valid.n == 0:
+        run.n_no_gt += 1
+        return
+    score = FrameScorer.of(valid)
     for label, m in built:
         row = _score_method(run, label, m, item, frame, score)
         run.rows.append(row)

@@ -33,6 +33,7 @@ __all__ = [
     "aligned_to_depth",
     "to_disparity",
     "frame_disparity",
+    "frame_valid_gt",
     "frame_agl",
     "register_method",
     "get_method",
@@ -141,6 +142,22 @@ def frame_disparity(rel, frame: Frame) -> np.ndarray:
     x = to_disparity(rel, frame.kind)
     frame.cache["disparity"] = (rel, x)
     return x
+
+
+def frame_valid_gt(frame: Frame):
+    """The valid pixels of ``frame.gt_depth`` in its depth range
+    (:func:`uavid3d.metrics.valid_gt`), memoised in ``frame.cache``: the evaluation's scorer
+    and the ``reference-*`` methods select the same pixels once. ``None`` without GT."""
+    from ..metrics import valid_gt
+
+    if frame.gt_depth is None:
+        return None
+    hit = frame.cache.get("valid_gt")
+    if hit is None or hit[0] is not frame.gt_depth:
+        lo, hi = frame.depth_range
+        hit = (frame.gt_depth, valid_gt(frame.gt_depth, min_depth=lo, max_depth=hi))
+        frame.cache["valid_gt"] = hit
+    return hit[1]
 
 
 def aligned_to_depth(disp, max_depth: float) -> np.ndarray:

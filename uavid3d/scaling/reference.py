@@ -9,20 +9,19 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..align import DegenerateFitError, lsq_scale_shift, median_scale
+from ..align import DegenerateFitError, lsq_pairs, median_scale
 from ..errors import InputError
-from ..metrics import valid_mask
-from .base import Frame, Method, ScaleResult, aligned_to_depth, frame_disparity, register_method
+from .base import Frame, Method, ScaleResult, aligned_to_depth, frame_disparity, frame_valid_gt, register_method
 
 
 def _gt(frame: Frame, shape, name):
-    if frame.gt_depth is None:
+    """The frame's valid GT pixels (:func:`frame_valid_gt`), checked against the prediction."""
+    v = frame_valid_gt(frame)
+    if v is None:
         raise InputError(f"{name} needs the frame's reference depth (frame.gt_depth)")
-    g = np.asarray(frame.gt_depth, np.float64)
-    if g.shape != tuple(shape):
-        raise ValueError(f"{name}: GT is {g.shape}, prediction is {tuple(shape)}")
-    lo, hi = frame.depth_range
-    return g, valid_mask(g, min_depth=lo, max_depth=hi)
+    if v.shape != tuple(shape):
+        raise ValueError(f"{name}: GT is {v.shape}, prediction is {tuple(shape)}")
+    return v
 
 
 @register_method
@@ -35,13 +34,18 @@ class ReferenceLSQ(Method):
 
     def recover(self, rel, frame: Frame) -> ScaleResult:
         x = frame_disparity(rel, frame)
-        g, m = _gt(frame, x.shape, self.name)
-        y = np.where(m, 1.0 / np.where(m, g, 1.0), np.nan)
+        v = _gt(frame, x.shape, self.name)
+        # The valid GT pixels gathered: the pairs lsq_scale_shift(x, 1/g, valid) selects, in
+        # the same order, without five frame-sized float64 temporaries.
+        xs = x.reshape(-1)[v.idx].astype(np.float64)
+        ys = 1.0 / v.g
+        fin = np.isfinite(xs)
+        n = int(np.count_nonzero(fin))
+        fin &= np.isfinite(ys)
         try:
-            s, t = lsq_scale_shift(x, y, m)
+            s, t = lsq_pairs(xs[fin], ys[fin])
         except DegenerateFitError as e:
             return ScaleResult.failed(self.name, str(e))
-        n = int(np.count_nonzero(m & np.isfinite(x)))
         return ScaleResult(aligned_to_depth(s * x + t, frame.depth_range[1]), s, t, n,
                            method=self.name)  # fmt: skip
 
@@ -58,11 +62,12 @@ class ReferenceMedian(Method):
         x = frame_disparity(rel, frame)
         with np.errstate(divide="ignore", invalid="ignore"):
             pred = np.where(np.isfinite(x) & (x > 0), 1.0 / x, np.nan)
-        g, m = _gt(frame, x.shape, self.name)
+        v = _gt(frame, x.shape, self.name)
+        pv = pred.reshape(-1)[v.idx]  # the valid pixels' pairs, as median_scale(pred, g, valid)
         try:
-            s = median_scale(pred, g, m)
+            s = median_scale(pv, v.g)
         except DegenerateFitError as e:
             return ScaleResult.failed(self.name, str(e))
         depth = np.where(np.isfinite(pred), s * pred, frame.depth_range[1]).astype(np.float32)
-        n = int(np.count_nonzero(m & np.isfinite(pred)))
+        n = int(np.count_nonzero(np.isfinite(pv)))
         return ScaleResult(depth, s, 0.0, n, method=self.name, space="depth")
