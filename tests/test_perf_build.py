@@ -190,3 +190,26 @@ def test_a_curve_run_until_before_georeg_reports_no_camera_verdict():
     (line,) = target_lines({"summary": {"global": s}, "rows": rows})
     assert "1.50 in wall seconds, 0.50 in CPU seconds" in line
     assert "registered - % at 96 (>= 95 %: not measured)" in line and "0.0 %" not in line
+
+
+def test_fusion_upsample_reaches_the_dense_stage_of_every_point(curve):
+    """``--fusion-upsample 1`` (what fits 384 frames in memory): the stage processes build the
+    recipe with it (the dense record's parameters say 1 where the recipe's default is 2), in a
+    workdir of its own, and the tables say so; a value below 1 is refused before any work."""
+    from uavid3d.perf.build_curve import build_curve
+
+    out, full = curve
+    res = build_curve(out, **{**ARGS, "sizes": (6,)}, fusion_upsample=1)
+    (r,) = res["rows"]
+    assert r["complete"] and r["workdir"].endswith("-n6-fu1") and res["fusion_upsample"] == 1
+
+    def dense(row):
+        rec = json.loads((Path(row["workdir"]) / "build" / "tiny-a" / "records" / "dense.json").read_text())
+        return rec["key_parts"]["params"]["conf"]["fusion_upsample"], rec["summary"]["cloud_points"]
+
+    (fu1, pts1), (fu2, pts2) = dense(r), dense(_row(full, 6))
+    assert (fu1, fu2) == (1, 2) and pts1 < pts2  # fewer fused points on the image grid
+    assert "dense.fusion_upsample 1" in (out / "build_curve.md").read_text()
+    with pytest.raises(InputError, match="--fusion-upsample"):
+        build_curve(out / "bad", **ARGS, fusion_upsample=0)
+    assert not (out / "bad").exists()

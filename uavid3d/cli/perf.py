@@ -44,6 +44,8 @@ def register(sub) -> None:
     b.add_argument(
         "--until", metavar="STAGE", help="build up to STAGE only (default: the whole build)"
     )
+    b.add_argument("--fusion-upsample", type=int, help="the dense stage's fusion_upsample at every size "
+                   "(default the recipe's, 2; 1 fuses ~4x fewer points: what fits 384 frames in memory)")
     b.add_argument("--memory-limit-gb", type=float, help="stop a stage whose processes hold more than this "
                    "(default: no limit)")  # fmt: skip
     b.add_argument("--memory-reserve-gb", type=float, default=1.5, help="stop a stage holding > 2 GB when "
@@ -78,7 +80,7 @@ def _build(args) -> int:
     res = build_curve(args.out, preset=args.preset, sizes=_ints("--sizes", args.sizes), mappers=mappers,
                       size=size, seed=args.seed, scene=args.scene, until=args.until,
                       memory_limit_mb=None if args.memory_limit_gb is None else 1024 * args.memory_limit_gb,
-                      reserve_mb=1024 * args.memory_reserve_gb)  # fmt: skip
+                      reserve_mb=1024 * args.memory_reserve_gb, fusion_upsample=args.fusion_upsample)  # fmt: skip
     if args.json:
         print(json.dumps(res, indent=2))
     else:

@@ -86,9 +86,12 @@ def _recipe_file(preset: str) -> Path:
     return f
 
 
-def curve_recipe(preset: str, raw, size, mapper: str, scene: str | None = None):
+def curve_recipe(preset: str, raw, size, mapper: str, scene: str | None = None,
+                 fusion_upsample: int | None = None):  # fmt: skip
     """The recipe of ``scene`` (default ``<preset>-a``) on the synthesized ``raw`` folder, at
-    frame ``size`` (H, W), with ``sfm.mapper`` = ``mapper``."""
+    frame ``size`` (H, W), with ``sfm.mapper`` = ``mapper`` (and ``dense.fusion_upsample``
+    where given: the fused cloud, the dense stage's peak memory, is ~4x smaller at 1 than at
+    the default 2)."""
     from ..builder.recipe import load_recipes
 
     if mapper not in MAPPERS:
@@ -101,6 +104,8 @@ def curve_recipe(preset: str, raw, size, mapper: str, scene: str | None = None):
     r = by[scene]
     r.frames.size = [int(size[0]), int(size[1])]
     r.sfm.mapper = mapper
+    if fusion_upsample is not None:
+        r.dense.fusion_upsample = int(fusion_upsample)
     return r
 
 
@@ -152,7 +157,8 @@ def _stage_child(spec: dict, stage: str) -> dict:
     from ..builder.pipeline import run_build
 
     start, start_mb = resource.getrusage(resource.RUSAGE_SELF), _hwm_mb()
-    recipe = curve_recipe(spec["preset"], spec["raw"], spec["size"], spec["mapper"], spec["scene"])
+    recipe = curve_recipe(spec["preset"], spec["raw"], spec["size"], spec["mapper"], spec["scene"],
+                          spec.get("fusion_upsample"))  # fmt: skip
     res = run_build(recipe, spec["workdir"], until=stage, accept_qa=True)
     me, ch = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = me.ru_utime + me.ru_stime + ch.ru_utime + ch.ru_stime - start.ru_utime - start.ru_stime
@@ -349,7 +355,7 @@ def _refresh(workdir: Path, scene: str, stages: dict[str, dict]) -> dict[str, di
 
 
 def curve_case(out: Path, *, preset: str, mapper: str, n: int, size, seed: int, scene: str | None = None,
-               until: str | None = None, guard: dict | None = None) -> dict:  # fmt: skip
+               until: str | None = None, guard: dict | None = None, fusion_upsample: int | None = None) -> dict:  # fmt: skip
     """One point of the curve: synthesize (unless kept), build stage by stage, measure
     (``guard``: the memory guard of :func:`_in_fresh_process`)."""
     guard = {"reserve_mb": RESERVE_MB} if guard is None else guard
@@ -360,10 +366,11 @@ def curve_case(out: Path, *, preset: str, mapper: str, n: int, size, seed: int, 
     names = names[: names.index(until) + 1] if until else names
     per_seq = _frames_per_sequence(preset, scene, n)
     raw = _synth(out, preset, seed, per_seq, size)
-    recipe = curve_recipe(preset, raw, size, mapper, scene)
-    workdir = (out / "work" / f"{preset}-{size[0]}x{size[1]}-s{seed}-{mapper}-n{n}").resolve()
+    recipe = curve_recipe(preset, raw, size, mapper, scene, fusion_upsample)
+    fu = "" if fusion_upsample is None else f"-fu{int(fusion_upsample)}"
+    workdir = (out / "work" / f"{preset}-{size[0]}x{size[1]}-s{seed}-{mapper}-n{n}{fu}").resolve()
     spec = {"preset": preset, "raw": str(raw.resolve()), "size": list(size), "mapper": mapper,
-            "scene": recipe.scene, "workdir": str(workdir)}  # fmt: skip
+            "scene": recipe.scene, "workdir": str(workdir), "fusion_upsample": fusion_upsample}  # fmt: skip
     row = {"mapper": mapper, "frames": n, "frames_per_sequence": per_seq, "scene": recipe.scene,
            "workdir": str(workdir), "status": "ok", "stages": {}}  # fmt: skip
     cached = _cached_prefix(recipe, workdir, names)
@@ -441,12 +448,14 @@ def summarize(rows: list[dict]) -> dict:
 
 def build_curve(out, *, preset: str = "flat-urban", sizes=(24, 48, 96, 192, 384), mappers=MAPPERS,
                 size=None, seed: int = 0, scene: str | None = None, until: str | None = None,
-                memory_limit_mb: float | None = None, reserve_mb: float = RESERVE_MB) -> dict:  # fmt: skip
+                memory_limit_mb: float | None = None, reserve_mb: float = RESERVE_MB,
+                fusion_upsample: int | None = None) -> dict:  # fmt: skip
     """The whole curve into ``out`` (see the module docstring); every mapper at every size, the
     first mapper at all sizes first. ``build_curve.json``/``.md``/``.png`` are rewritten after
     each point, so an interrupted run leaves the points it finished. A stage process is
     stopped (its point fails) when it holds more than ``memory_limit_mb`` or the machine gets
-    below ``reserve_mb`` available."""
+    below ``reserve_mb`` available. ``fusion_upsample``: the dense stage's, at every size (default
+    the recipe's)."""
     from ..builder.pipeline import stage_names
     from ..demo import DEMO_SIZE
     from ..store import atomic_write_bytes, atomic_write_json
@@ -463,14 +472,18 @@ def build_curve(out, *, preset: str = "flat-urban", sizes=(24, 48, 96, 192, 384)
         raise InputError(f"--until: unknown stage {until!r}; stages are {', '.join(stage_names())}")
     names = stage_names()
     guard = {"limit_mb": memory_limit_mb, "reserve_mb": reserve_mb}
+    if fusion_upsample is not None and int(fusion_upsample) < 1:
+        raise InputError(f"--fusion-upsample: expected an integer >= 1, got {fusion_upsample}")
     res = {"preset": preset, "scene": scene or f"{preset}-a", "seed": seed, "size": list(size), "sizes": sizes,
+           "fusion_upsample": fusion_upsample,
            "mappers": list(mappers), "stages": names[: names.index(until) + 1] if until else names,
            "memory_method": MEMORY_METHOD, "memory_guard": guard, "rows": [], "summary": {}}  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
     for mapper in mappers:
         for n in sizes:
             res["rows"].append(curve_case(out, preset=preset, mapper=mapper, n=n, size=size, seed=seed,
-                                          scene=scene, until=until, guard=guard))  # fmt: skip
+                                          scene=scene, until=until, guard=guard,
+                                          fusion_upsample=fusion_upsample))  # fmt: skip
             res["summary"] = summarize(res["rows"])
             atomic_write_json(out / "build_curve.json", res)
             atomic_write_bytes(out / "build_curve.md", markdown_table(res).encode())

@@ -57,7 +57,9 @@ def markdown_table(res: dict) -> str:
     ratio and targets per mapper."""
     stages = res["stages"]
     lines = [f"Build cost curve: scene {res['scene']} (preset {res['preset']}, seed {res['seed']}, "
-             f"{res['size'][0]}x{res['size'][1]}), frames per scene; seconds per frame per stage are the build "
+             f"{res['size'][0]}x{res['size'][1]}"
+             + (f", dense.fusion_upsample {res['fusion_upsample']}" if res.get("fusion_upsample") else "")
+             + "), frames per scene; seconds per frame per stage are the build "
              "records' wall clock divided by the frames; camera centres against the synthetic truth after "
              "georeferencing.", "",
              "| mapper | frames | " + " | ".join(f"{s} s/frame" for s in stages)
