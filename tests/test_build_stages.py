@@ -182,7 +182,7 @@ pycolmap.Database.open(db).close()
 names = sorted(p.name for p in pathlib.Path("{d}").glob("*.png"))
 pycolmap.import_images(db, "{d}", image_names=names)
 pycolmap.extract_features(db, "{d}", image_names=names, device=pycolmap.Device.cpu)
-build_vocab_tree(pathlib.Path(db), pathlib.Path("{tmp_path}/tree.bin"), words=64, seed=0, threads=1)
+build_vocab_tree(pathlib.Path(db), pathlib.Path("{tmp_path}/tree.bin"), words=64, seed=0)
 pathlib.Path("{tmp_path}/pairs.txt").write_text("f0.png f1.png\\n")
 n = _match_task(db, "{tmp_path}/pairs.txt", "{tmp_path}/tree.bin", dict(_BASE, retrieval_images=5), "{tmp_path}/log.txt")
 print("verified", n)
@@ -191,3 +191,17 @@ print("verified", n)
     assert r.returncode == 0, r.stderr[-2000:]
     assert int(r.stdout.split("verified")[1]) > 1  # retrieval added pairs beyond the one listed
     assert "Generating image pairs with vocabulary tree" in (tmp_path / "log.txt").read_text()
+
+
+def test_vocab_tree_is_the_same_tree_every_time(tiny_reference, tmp_path):
+    """The retrieval tree decides which pairs are matched: built again from the reference
+    build's database, it is the reference's file byte for byte, every time (on two threads
+    faiss k-means gave another tree in 4 of 12 builds on a loaded machine, and with it another
+    model)."""
+    from uavid3d.builder.sfm import build_vocab_tree
+
+    sfm = tiny_reference[0] / "build" / "tiny-a" / "sfm"
+    want = (sfm / "vocab_tree.bin").read_bytes()
+    for i in range(8):
+        out = build_vocab_tree(sfm / "database.db", tmp_path / f"tree{i}.bin", words=4096, seed=0)
+        assert out.read_bytes() == want, f"build {i} gave another tree"

@@ -152,7 +152,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
                                       camera_mode=pycolmap.CameraMode.PER_FOLDER, extraction_options=eo,
                                       device=pycolmap.Device.cpu)  # fmt: skip
             if len(pairs) > 5000:  # retrieval instead of all pairs
-                vocab = build_vocab_tree(db, tmp / "vocab.bin", words=1024, seed=0, threads=threads)
+                vocab = build_vocab_tree(db, tmp / "vocab.bin", words=1024, seed=0)
                 vtree = _retrieval_pairs(db, vocab, retrieval)
                 pairs = sorted({(a, b) if a < b else (b, a) for a, b in vtree if seq_of[a] != seq_of[b]})
             (tmp / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))

@@ -111,10 +111,15 @@ def sequential_pairs(names_by_seq: dict[str, list[str]], overlap: int, quadratic
     return pairs
 
 
-def build_vocab_tree(database: Path, out: Path, *, words: int, seed: int, threads: int) -> Path:
+def build_vocab_tree(database: Path, out: Path, *, words: int, seed: int) -> Path:
     """A vocabulary tree from the database's own descriptors (a deterministic subsample), so
     retrieval never needs a downloaded one. faiss k-means wants ~40 training points per word;
-    more only costs time (200k descriptors x 100 iterations took 7 minutes here)."""
+    more only costs time (200k descriptors x 100 iterations took 7 minutes here).
+
+    One thread: faiss k-means on two threads gave another tree in 4 of 12 builds from the same
+    database on a loaded machine (one thread: 12 of 12 the same), and another tree proposes other
+    pairs, so another model (the rare SfM differences between identical builds, e.g. a pair
+    matched with 0 instead of 79 matches). It costs ~2 s on a 48-frame scene."""
     import pycolmap
 
     db = pycolmap.Database.open(str(database))
@@ -137,7 +142,7 @@ def build_vocab_tree(database: Path, out: Path, *, words: int, seed: int, thread
     bo.num_visual_words = words
     bo.num_iterations = 25
     bo.num_rounds = 1
-    bo.num_threads = threads
+    bo.num_threads = 1
     index.build(bo, pycolmap.FeatureDescriptorsFloat(pycolmap.FeatureExtractorType.SIFT, allf))
     index.write(str(out))
     return out
@@ -418,8 +423,7 @@ def _match(executor, work: Path, db: str, names_by_seq: dict, conf: dict, log: s
     if conf["loop_closure"]:
         vocab = work / "vocab_tree.bin"
         with native_log(log):
-            build_vocab_tree(Path(db), vocab, words=int(conf["vocab_words"]), seed=int(conf["seed"]),
-                             threads=int(conf["num_threads"]))  # fmt: skip
+            build_vocab_tree(Path(db), vocab, words=int(conf["vocab_words"]), seed=int(conf["seed"]))
         vocab = str(vocab)
     executor.run(_match_task, db, str(work / "pairs.txt"), vocab, conf, log)
 
