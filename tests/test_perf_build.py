@@ -66,7 +66,10 @@ def test_stage_seconds_are_the_records(curve):
         assert r["whole_s_per_frame"] == pytest.approx(r["whole_s"] / n)
         sfm = json.loads((wd / "build" / "tiny-a" / "sfm" / "sfm.json").read_text())
         assert sfm["conf"]["mapper"] == "global"
-        assert (out / "raw" / f"tiny-96x192-s0-f{n // 2}" / "world.json").exists()
+        raw = out / "raw" / f"tiny-96x192-s0-f{n // 2}-tiny-a"
+        assert (raw / "world.json").exists()
+        # only the built scene's sequences are rendered (tiny-a: seq1, seq2; not tiny-b's seq3)
+        assert sorted(p.name for p in (raw / "sequences").iterdir() if p.is_dir()) == ["seq1", "seq2"]
 
 
 def test_registration_and_camera_errors_match_the_published_scene(curve):
@@ -74,7 +77,7 @@ def test_registration_and_camera_errors_match_the_published_scene(curve):
     for n in SIZES:
         r = _row(res, n)
         built = _centres(Path(r["workdir"]) / "dataset" / "tiny-a")
-        gt = _centres(out / "raw" / f"tiny-96x192-s0-f{n // 2}" / "gt" / "tiny-a")
+        gt = _centres(out / "raw" / f"tiny-96x192-s0-f{n // 2}-tiny-a" / "gt" / "tiny-a")
         assert len(gt) == n
         e = np.array([np.linalg.norm(c - gt[fid]) for fid, c in built.items()])
         assert r["registered"] == len(built) and r["registered_fraction"] == pytest.approx(

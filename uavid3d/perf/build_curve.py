@@ -10,8 +10,8 @@ so retrieval has loops (the orbit comes round every ~120 frames) and cross-seque
 find. ``N`` frames per scene are ``N / 2`` per sequence: at 384 the forward pass is 480 m long
 and stays inside the 500 m wide settlement (the world's area grows to cover the views,
 ``synth.world._plan_flights``); a single 384-frame forward pass (960 m) would run ~230 m past
-the houses at both ends, over fields. The preset's other scenes are synthesized too
-(``generate`` renders every sequence) but not built.
+the houses at both ends, over fields. Only the scene's sequences are rendered (the world, its
+LiDAR, GDEM and GCPs are the whole preset's, so those files are the whole world's).
 
 **Mappers.** ``global`` and ``incremental`` set the recipe's ``sfm.mapper`` and nothing else:
 features, sequential overlap within a sequence and the local vocabulary tree across (the
@@ -37,7 +37,7 @@ builder's (cached stages are skipped); a stage's memory and CPU figures are kept
 ``<workdir>/perf/<stage>.json`` tied to its record, so a rerun reports them again without
 rebuilding. What an interrupted run left of a stage (``.partial/<stage>``) is discarded: a
 resumed stage's record would time only the rest. Layout under ``out``:
-``raw/<preset>-<H>x<W>-s<seed>-f<N/2>/`` (synth), ``work/<preset>-<H>x<W>-s<seed>-<mapper>-n<N>/``
+``raw/<preset>-<H>x<W>-s<seed>-f<N/2>-<scene>/`` (synth), ``work/<preset>-<H>x<W>-s<seed>-<mapper>-n<N>/``
 (a build's workdir), ``build_curve.json``, ``build_curve.md``, ``build_curve.png``
 (:mod:`uavid3d.perf.build_plot`).
 """
@@ -117,15 +117,18 @@ def _frames_per_sequence(preset: str, scene: str | None, n: int) -> int:
     return n // nseq
 
 
-def _synth(out: Path, preset: str, seed: int, per_seq: int, size) -> Path:
+def _synth(out: Path, preset: str, seed: int, per_seq: int, size, scene: str) -> Path:
+    """The world with only ``scene``'s sequences rendered (its files are byte for byte the whole
+    world's: ``generate(sequences=...)``; the other scenes' frames would cost a third more)."""
     from ..synth import generate
 
-    raw = out / "raw" / f"{preset}-{size[0]}x{size[1]}-s{seed}-f{per_seq}"
+    seqs = [q.name for q in curve_recipe(preset, ".", (16, 16), MAPPERS[0], scene).sequences]
+    raw = out / "raw" / f"{preset}-{size[0]}x{size[1]}-s{seed}-f{per_seq}-{scene}"
     if not (raw / "world.json").exists():
         log.info(
-            "build curve: synthesizing %s, %d frames per sequence at %dx%d", preset, per_seq, *size
+            "build curve: synthesizing %s (%s), %d frames per sequence at %dx%d", preset, ", ".join(seqs), per_seq, *size
         )
-        generate(preset, raw, seed=seed, frames=per_seq, size=size, progress=False)
+        generate(preset, raw, seed=seed, frames=per_seq, size=size, progress=False, sequences=seqs)
     return raw
 
 
@@ -365,7 +368,8 @@ def curve_case(out: Path, *, preset: str, mapper: str, n: int, size, seed: int, 
     names = stage_names()
     names = names[: names.index(until) + 1] if until else names
     per_seq = _frames_per_sequence(preset, scene, n)
-    raw = _synth(out, preset, seed, per_seq, size)
+    recipe = curve_recipe(preset, ".", size, mapper, scene, fusion_upsample)
+    raw = _synth(out, preset, seed, per_seq, size, recipe.scene)
     recipe = curve_recipe(preset, raw, size, mapper, scene, fusion_upsample)
     fu = "" if fusion_upsample is None else f"-fu{int(fusion_upsample)}"
     workdir = (out / "work" / f"{preset}-{size[0]}x{size[1]}-s{seed}-{mapper}-n{n}{fu}").resolve()
