@@ -118,12 +118,12 @@ class FrameScorer:
         """A scorer of the frame whose valid pixels are ``valid``."""
         self = cls.__new__(cls)
         self._args, self._work = None, None
-        self._set(valid)
+        self._set(valid, "the depth range")
         return self
 
-    def _set(self, valid: ValidGT) -> None:
+    def _set(self, valid: ValidGT, where: str) -> None:
         if valid.n == 0:
-            raise ValueError("no valid GT pixel in the depth range: the frame cannot be scored")
+            raise ValueError(f"no valid GT pixel in {where}: the frame cannot be scored")
         self.valid = valid
 
     def __call__(self, pred, *, clip: tuple[float, float] | None = None) -> dict:
@@ -131,10 +131,7 @@ class FrameScorer:
         ``np.clip`` of the whole frame would)."""
         if self.valid is None:
             gt, lo, hi, mask = self._args
-            v = valid_gt(gt, min_depth=lo, max_depth=hi, mask=mask)
-            if v.n == 0:
-                raise ValueError(f"no valid GT pixel in [{lo}, {hi}] m: the frame cannot be scored")
-            self._set(v)
+            self._set(valid_gt(gt, min_depth=lo, max_depth=hi, mask=mask), f"[{lo}, {hi}] m")
         v = self.valid
         p = np.asarray(pred)
         if p.shape != v.shape:
