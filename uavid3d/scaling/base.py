@@ -172,7 +172,8 @@ def aligned_to_depth(disp, max_depth: float) -> np.ndarray:
         d = d.astype(np.float64, copy=False)
     ok = d > 0  # False for NaN too
     out = np.full(d.shape, np.float32(max_depth), np.float32)
-    np.divide(d.dtype.type(1), d, out=out, where=ok, casting="unsafe")
+    with np.errstate(over="ignore"):  # 1 / a subnormal float32 is inf, as the float64 path casts it
+        np.divide(d.dtype.type(1), d, out=out, where=ok, casting="unsafe")
     return out
 
 
