@@ -117,12 +117,12 @@ def _frames_per_sequence(preset: str, scene: str | None, n: int) -> int:
     return n // nseq
 
 
-def _synth(out: Path, preset: str, seed: int, per_seq: int, size, scene: str) -> Path:
-    """The world with only ``scene``'s sequences rendered (its files are byte for byte the whole
-    world's: ``generate(sequences=...)``; the other scenes' frames would cost a third more)."""
+def _synth(out: Path, preset: str, seed: int, per_seq: int, size, scene: str, seqs: list[str]) -> Path:
+    """The world with only ``scene``'s sequences ``seqs`` rendered (its files are byte for byte
+    the whole world's: ``generate(sequences=...)``; the other scenes' frames would cost a third
+    more)."""
     from ..synth import generate
 
-    seqs = [q.name for q in curve_recipe(preset, ".", (16, 16), MAPPERS[0], scene).sequences]
     raw = out / "raw" / f"{preset}-{size[0]}x{size[1]}-s{seed}-f{per_seq}-{scene}"
     if not (raw / "world.json").exists():
         log.info(
@@ -368,8 +368,8 @@ def curve_case(out: Path, *, preset: str, mapper: str, n: int, size, seed: int, 
     names = stage_names()
     names = names[: names.index(until) + 1] if until else names
     per_seq = _frames_per_sequence(preset, scene, n)
-    recipe = curve_recipe(preset, ".", size, mapper, scene, fusion_upsample)
-    raw = _synth(out, preset, seed, per_seq, size, recipe.scene)
+    probe = curve_recipe(preset, ".", size, mapper, scene)  # its scene and sequences, before the world exists
+    raw = _synth(out, preset, seed, per_seq, size, probe.scene, [q.name for q in probe.sequences])
     recipe = curve_recipe(preset, raw, size, mapper, scene, fusion_upsample)
     fu = "" if fusion_upsample is None else f"-fu{int(fusion_upsample)}"
     workdir = (out / "work" / f"{preset}-{size[0]}x{size[1]}-s{seed}-{mapper}-n{n}{fu}").resolve()
