@@ -408,7 +408,10 @@ class _Run:
             off = np.array([0.0, 0.0, g.gcp.height_offset_m or 0.0])
             gcps = {n: [(uv, im.image_id, v[0][3]["geo"] - self.shift + off) for uv, im, _, _ in v]
                     for n, v in obs.items()}  # fmt: skip
-        fl = flightlog_positions(self.recipe, rec, self.frames_info, self.shift) if g.flightlog is not None else {}
+        fl = {}
+        if g.flightlog is not None:
+            fl = flightlog_positions(self.recipe, self.frames_info, self.shift,
+                                     names={rec.images[i].name for i in rec.reg_image_ids()})  # fmt: skip
         return georeg_qa.QaInputs(self.lidar_stable, self.lidar_stable_normals, cKDTree(self.lidar_stable),
                                   gcps, fl, np.asarray(ids), seq_of)  # fmt: skip
 

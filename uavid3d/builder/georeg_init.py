@@ -125,13 +125,13 @@ def gcp_init(gcps: GcpFile, spec, conf, rec, frames_info, sfm_info, shift, heigh
     return M, report
 
 
-def flightlog_positions(recipe, rec, frames_info, shift) -> dict[str, np.ndarray]:
-    """The flight log's position (scene CRS minus ``shift``) of each registered image, by image
-    name: rows naming the frame's file, else interpolated at the frame's index or time."""
+def flightlog_positions(recipe, frames_info, shift, names=None) -> dict[str, np.ndarray]:
+    """The flight log's position (scene CRS minus ``shift``) of each frame, by image name (only
+    those in ``names`` when given, e.g. a model's registered images): rows naming the frame's
+    file, else interpolated at the frame's index or time."""
     fl = recipe.georef.flightlog
     tf = None
     out: dict[str, np.ndarray] = {}
-    by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
     frames_by_seq: dict[str, list[dict]] = {}
     for f in frames_info["frames"]:
         frames_by_seq.setdefault(f["sequence"], []).append(f)
@@ -159,7 +159,7 @@ def flightlog_positions(recipe, rec, frames_info, shift) -> dict[str, np.ndarray
             key, kpos = key[order], pos[order]
         for f in frames_by_seq.get(seq.name, []):
             iname = str(Path(f["image"]).relative_to("images"))
-            if iname not in by_name:
+            if names is not None and iname not in names:
                 continue
             g = by_file.get(Path(f["source"].split("#")[0]).name) if "#" not in f["source"] else None
             if g is None and key is not None:
@@ -174,8 +174,8 @@ def flightlog_positions(recipe, rec, frames_info, shift) -> dict[str, np.ndarray
 
 def flightlog_init(recipe, conf, rec, frames_info, shift):
     """Camera centres -> GPS positions, robust to a straight flight line."""
-    pos = flightlog_positions(recipe, rec, frames_info, shift)
     by_name = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
+    pos = flightlog_positions(recipe, frames_info, shift, names=by_name)
     src = [by_name[n].projection_center() for n in pos]
     tgt = list(pos.values())
     if len(src) < 3:

@@ -152,6 +152,9 @@ class SfmSpec:
     mapper: Literal["incremental", "global"] | None = None
     mapper_threads: int | None = None
     seed: int | None = None
+    pose_priors: Literal["auto", "flightlog", "none"] | None = None
+    prior_sigma_m: list[float] | None = None
+    prior_ransac_m: float | None = None
 
 
 @dataclass
@@ -189,6 +192,7 @@ class GeoQaSpec:
     gcp_rmse_m: float | None = None  # per sequence: GCP reprojection errors on the ground (m)
     flightlog_max_m: float | None = None  # any frame, horizontal or vertical (bias removed)
     min_gcps: int | None = None  # fewer GCPs: no GCP bound and no GCP bundle adjustment
+    camera_sigma_m: float | None = None  # any frame: GCP-limited camera-centre sigma (default: not gated)
 
 
 @dataclass

@@ -14,6 +14,13 @@ Steps (each one a per-scene task on the executor; a resumed build skips finished
    ``loop_closure`` there is no retrieval at all.
 3. **map**: incremental (``incremental_mapping``) or global (``global_mapping``, GLOMAP) as the
    preset says; seeded; the largest model is kept, the others are reported in ``sfm.json``.
+   With **pose priors** (the flight log's camera positions, a local Cartesian frame of the
+   scene CRS), the incremental mapper reads them from the database (``use_prior_position``:
+   each global adjustment is aligned onto them and held by them, robust loss); the global
+   mapper has no prior term, so its kept model is aligned onto the priors and adjusted with
+   pycolmap's pose-prior bundle adjuster afterwards. The model is then in that frame (metric,
+   z up) instead of COLMAP's arbitrary one; the priors' weak GPS sigma leaves the shape to the
+   tie points and keeps a long pass from wandering off the flown track.
 4. **undistort** (self-calibrated cameras only): ``undistort_images``, then resize to the
    output size with K and the keypoints scaled, so the model is PINHOLE at ``frames.size``.
 
@@ -47,10 +54,12 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import InputError
 from ..store import atomic_write_bytes, atomic_write_json
 from .common import BuildError, colmap_reconstruction_stats, native_log
 
-__all__ = ["PRESETS", "confs", "main", "sequential_pairs", "build_vocab_tree"]
+__all__ = ["PRESETS", "confs", "main", "sequential_pairs", "build_vocab_tree", "prior_bundle_adjustment", "pose_priors",
+           "uses_priors"]
 
 _BASE = {
     "mapper": "incremental",
@@ -72,6 +81,11 @@ _BASE = {
     "ransac_max_error": 4.0,
     "seed": 0,
     "vocab_words": 4096,
+    # Camera-position priors in the mapping (module docstring, step 3): "auto" uses the flight
+    # log where the recipe has one, "flightlog" requires it, "none" maps without.
+    "pose_priors": "auto",
+    "prior_sigma_m": [3.0, 3.0, 10.0],  # x, y, z std of a prior (GPS: metres, heights worse)
+    "prior_ransac_m": 6.0,  # the model's Sim3 onto the priors before the prior-held adjustment
 }
 PRESETS = {
     "sequential-incremental": {**_BASE},
@@ -223,11 +237,17 @@ def _match_task(db_path: str, pairs_path: str, vocab_path: str | None, conf: dic
 
 
 def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_intrinsics: bool, log: str,
-              keep_as: str = "model") -> dict:  # fmt: skip
+              keep_as: str = "model", priors: dict | None = None) -> dict:  # fmt: skip
+    """Map the database's matches; ``priors``: ``{image name: [x, y, z]}`` camera positions
+    (Cartesian, metres) or None. The database is the step's own copy, so the priors written
+    into it never reach the stage's."""
     import pycolmap
 
     shutil.rmtree(models_dir, ignore_errors=True)
     Path(models_dir).mkdir(parents=True)
+    sigma = np.asarray(conf["prior_sigma_m"], dtype=np.float64)
+    if priors:
+        _write_priors(db_path, priors, sigma)
     with native_log(log):
         pycolmap.set_random_seed(int(conf["seed"]))
         if conf["mapper"] == "global":
@@ -254,6 +274,9 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
             opts.random_seed = int(conf["seed"])
             opts.min_num_matches = int(conf["min_num_inliers"])
             opts.extract_colors = True
+            if priors:
+                opts.use_prior_position = True
+                opts.use_robust_loss_on_prior_position = True  # a GPS jump must not bend the model
             if not refine_intrinsics:
                 opts.ba_refine_focal_length = False
                 opts.ba_refine_extra_params = False
@@ -264,13 +287,82 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
     # Largest model first; ties by id, so the choice is deterministic.
     order = sorted(recs, key=lambda k: (-recs[k].num_reg_images(), k))
     best = order[0]
+    held = None
+    if priors and conf["mapper"] == "global":
+        held = prior_bundle_adjustment(recs[best], priors, sigma, float(conf["prior_ransac_m"]),
+                                       refine_intrinsics=refine_intrinsics)  # fmt: skip
     keep = Path(models_dir).parent / keep_as
     shutil.rmtree(keep, ignore_errors=True)
     keep.mkdir()
     recs[best].write_binary(str(keep))
     report = [{"id": int(k), **colmap_reconstruction_stats(recs[k]), "kept": k == best} for k in order]
     shutil.rmtree(models_dir)
-    return {"models": report}
+    out = {"models": report}
+    if priors:
+        out["pose_priors"] = {"frames": len(priors), "sigma_m": sigma.tolist(),
+                              "mapper": "incremental (use_prior_position)" if conf["mapper"] != "global"
+                              else "global, then the pose-prior bundle adjuster", **(held or {})}  # fmt: skip
+    return out
+
+
+def _write_priors(db_path: str, priors: dict, sigma: np.ndarray) -> None:
+    """One Cartesian position prior per image of the database that has one."""
+    import pycolmap
+
+    cov = np.diag(sigma**2)
+    db = pycolmap.Database.open(db_path)
+    try:
+        db.clear_pose_priors()
+        for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
+            p = priors.get(im.name)
+            if p is not None:
+                db.write_pose_prior(pycolmap.PosePrior(
+                    corr_data_id=im.data_id, position=np.asarray(p, dtype=np.float64), position_covariance=cov,
+                    coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))  # fmt: skip
+    finally:
+        db.close()
+
+
+def prior_bundle_adjustment(rec, priors: dict, sigma, ransac_m: float, *, refine_intrinsics: bool = False) -> dict:
+    """Align ``rec`` onto the camera-position ``priors`` (``{image name: xyz}``; a robust Sim3,
+    inliers within ``ransac_m``) and adjust it with pycolmap's pose-prior bundle adjuster:
+    reprojection (Cauchy, 1 px) plus each prior's Mahalanobis distance (``sigma`` per axis),
+    in place. For models whose mapper had no prior term (the global one)."""
+    import pycolmap
+
+    cov = np.diag(np.asarray(sigma, dtype=np.float64) ** 2)
+    pp = []
+    for iid in sorted(rec.reg_image_ids()):
+        im = rec.images[iid]
+        if im.name in priors:
+            pp.append(pycolmap.PosePrior(corr_data_id=im.data_id, position=np.asarray(priors[im.name], dtype=np.float64),
+                                         position_covariance=cov,
+                                         coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))  # fmt: skip
+    if len(pp) < 3:
+        return {"adjusted": False, "why": f"{len(pp)} registered frames have a prior (3 needed)"}
+    cfg = pycolmap.BundleAdjustmentConfig()
+    for iid in sorted(rec.reg_image_ids()):
+        cfg.add_image(iid)
+    opts = pycolmap.BundleAdjustmentOptions()
+    if not refine_intrinsics:
+        for cid in sorted(rec.cameras):
+            cfg.set_constant_cam_intrinsics(cid)
+        opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opts.ceres.loss_function_scale = 1.0
+    opts.ceres.solver_options.function_tolerance = 1e-6
+    opts.ceres.solver_options.num_threads = 1  # bitwise repeatable
+    opts.print_summary = False
+    po = pycolmap.PosePriorBundleAdjustmentOptions()
+    po.alignment_ransac.max_error = float(ransac_m)
+    po.alignment_ransac.random_seed = 0
+    po.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    summary = pycolmap.create_pose_prior_bundle_adjuster(opts, po, cfg, pp, rec).solve()
+    rec.update_point_3d_errors()
+    res = np.array([np.linalg.norm(rec.images[iid].projection_center() - priors[rec.images[iid].name])
+                    for iid in sorted(rec.reg_image_ids()) if rec.images[iid].name in priors])  # fmt: skip
+    return {"adjusted": True, "termination": str(getattr(summary, "termination_type", "")).split(".")[-1],
+            "prior_residual_median_m": float(np.median(res)), "prior_residual_max_m": float(np.max(res))}  # fmt: skip
 
 
 def _undistort_task(model_dir: str, image_dir: str, out_dir: str, out_hw, log: str) -> dict:
@@ -428,6 +520,31 @@ def _match(executor, work: Path, db: str, names_by_seq: dict, conf: dict, log: s
     executor.run(_match_task, db, str(work / "pairs.txt"), vocab, conf, log)
 
 
+def uses_priors(recipe, conf: dict) -> bool:
+    """Whether the mapping of ``recipe`` with ``conf`` is held by flight-log priors."""
+    mode = conf["pose_priors"]
+    has_log = recipe.georef is not None and recipe.georef.flightlog is not None
+    if mode == "flightlog" and not has_log:
+        raise InputError(f"{recipe.name}: sfm.pose_priors is 'flightlog' but the recipe has no georef.flightlog")
+    return mode == "flightlog" or (mode == "auto" and has_log)
+
+
+def pose_priors(recipe, frames_info: dict, conf: dict) -> dict | None:
+    """The mapper's camera-position priors (``conf["pose_priors"]``): the flight log's position
+    of each frame in the scene CRS, minus their centre rounded to 100 m (a local frame that
+    keeps COLMAP's coordinates small), ``{image name: [x, y, z]}``; None without priors."""
+    from .georeg_init import flightlog_positions
+
+    if not uses_priors(recipe, conf):
+        return None
+    pos = flightlog_positions(recipe, frames_info, np.zeros(3))
+    if not pos:
+        raise InputError(f"{recipe.name}: no sampled frame has a flight-log position (check georef.flightlog: "
+                         "the files' image names, frame numbers or time offset)")  # fmt: skip
+    c = np.round(np.mean(list(pos.values()), axis=0) / 100.0) * 100.0
+    return {n: [float(v) for v in p - c] for n, p in sorted(pos.items())}
+
+
 def _summary(out: Path, conf: dict, names_by_seq: dict, calibrated: bool, distorted) -> dict:
     import pycolmap
 
@@ -446,13 +563,16 @@ def _summary(out: Path, conf: dict, names_by_seq: dict, calibrated: bool, distor
         "image_dir": "sfm" if not calibrated else "frames",
         "distorted_cameras": distorted,
         "image_camera": {rec.images[i].name: int(rec.images[i].camera_id) for i in sorted(rec.images)},
+        "pose_priors": report.get("pose_priors"),
     }
 
 
 def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, executor=None,
-         checkpoint=None, log_dir: Path | None = None) -> Path:  # fmt: skip
+         checkpoint=None, log_dir: Path | None = None, priors: dict | None = None) -> Path:  # fmt: skip
     """Reconstruct the frames of ``frames_dir`` (a ``frames`` stage output) into ``out``;
-    returns ``out/model``. Finished steps are skipped unless ``overwrite``."""
+    returns ``out/model``. ``priors``: camera positions ``{image name: [x, y, z]}`` (a local
+    Cartesian frame, metres) for the mapper, or None. Finished steps are skipped unless
+    ``overwrite``."""
     from .executor import LocalExecutor
     from .frames import read_frames_json
 
@@ -477,7 +597,7 @@ def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, ex
     # Self-calibrated models are undistorted afterwards: keep the raw one beside.
     kept = "model" if calibrated else "model_distorted"
     steps.on_db("map", lambda db: atomic_write_json(a / "models.json", executor.run(
-        _map_task, db, image_dir, str(a / "_models"), conf, not calibrated, log, kept)),
+        _map_task, db, image_dir, str(a / "_models"), conf, not calibrated, log, kept, priors)),
         keep=False, results=(kept, "models.json"))  # fmt: skip
     distorted = None
     if not calibrated:

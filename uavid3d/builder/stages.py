@@ -58,11 +58,29 @@ def _sfm_conf(r: Recipe) -> dict:
     return resolve_conf(r.sfm.preset, dataclasses.asdict(r.sfm))
 
 
-def _sfm_run(b: Build, out: Path) -> dict:
-    from .sfm import main
+def _sfm_params(r: Recipe) -> dict:
+    from .sfm import uses_priors
 
-    main(_sfm_conf(b.recipe), b.dir("frames"), out, executor=b.executor, checkpoint=b.checkpoint,
-         log_dir=b.logs)  # fmt: skip
+    conf = _sfm_conf(r)
+    return conf | ({"prior_flightlog": _asdict(r.georef.flightlog)} if uses_priors(r, conf) else {})
+
+
+def _sfm_inputs(r: Recipe) -> list[Path]:
+    from .sfm import uses_priors
+
+    if not uses_priors(r, _sfm_conf(r)):
+        return []
+    return [r.resolve(r.georef.flightlog.files.format(sequence=s.name)) for s in r.sequences]
+
+
+def _sfm_run(b: Build, out: Path) -> dict:
+    from .frames import read_frames_json
+    from .sfm import main, pose_priors
+
+    conf = _sfm_conf(b.recipe)
+    priors = None if (out / "sfm.json").exists() else pose_priors(b.recipe, read_frames_json(b.dir("frames")), conf)
+    main(conf, b.dir("frames"), out, executor=b.executor, checkpoint=b.checkpoint, log_dir=b.logs,
+         priors=priors)  # fmt: skip
     s = json.loads((out / "sfm.json").read_text())
     b.log(f"registered {s['registered']}/{s['images']} frames, {len(s['models'])} model(s), "
           f"{s['kept']['points3D']} points, reprojection error {s['kept']['mean_reprojection_error_px']:.3f} px")  # fmt: skip
@@ -179,7 +197,7 @@ def _stage(name: str, deps: tuple[str, ...], params, run, raw_inputs=lambda r: [
 
 _stage("frames", (), _frames_params, _frames_run, _frames_inputs)
 # database.db: SQLite pages written by several threads (see Stage.volatile)
-_stage("sfm", ("frames",), _sfm_conf, _sfm_run, volatile=("database.db",))
+_stage("sfm", ("frames",), _sfm_params, _sfm_run, _sfm_inputs, volatile=("database.db",))
 _stage("georeg", ("frames", "sfm"), _georeg_params, _georeg_run, _georeg_inputs, gate=_georeg_gate)
 _stage("sparse", ("frames", "georeg"), lambda r: dataclasses.asdict(r.sparse), _sparse_run)
 _stage("dense", ("frames", "sfm", "georeg"), _dense_params, _dense_run, _dense_inputs)
