@@ -217,3 +217,72 @@ def test_refusal_crosses_process_boundaries():
     e = pickle.loads(pickle.dumps(QaRefused("hilly-mixed-a", "georeg", ["seq1: SfM->LiDAR offset up to 0.41 m"])))
     assert isinstance(e, QaRefused) and e.lines == ["seq1: SfM->LiDAR offset up to 0.41 m"]
     assert "hilly-mixed-a: georeg failed the quality gate" in str(e)
+
+
+def test_camera_sigma_is_the_spread_of_the_gcp_held_similarity():
+    """``camera_sigma``'s linearised figure against a Monte Carlo of the thing it describes:
+    noisy GCP observations (0.7 px), the model's similarity re-solved from them each time
+    (nonlinear least squares, scipy), the camera centres' RMS displacement. Within 15 %."""
+    import pycolmap
+    from scipy.optimize import least_squares
+    from scipy.spatial.transform import Rotation
+
+    from uavid3d.builder.georeg_qa import QaInputs, camera_sigma
+
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 6, 200
+    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    o.camera_params = [300.0, 300.0, 160.0, 120.0]
+    o.camera_width, o.camera_height = 320, 240
+    pycolmap.set_random_seed(3)
+    rec = pycolmap.synthesize_dataset(o)
+    ids = sorted(rec.reg_image_ids())
+    pts = [p for p in sorted(rec.points3D) if rec.points3D[p].track.length() >= 3][:5]
+    X = np.array([rec.points3D[p].xyz for p in pts])
+    obs = [(k, iid) for k in range(len(pts)) for iid in ids if rec.images[iid].project_point(X[k]) is not None]
+    true_uv = np.array([rec.images[iid].project_point(X[k]) for k, iid in obs])
+    Rs = np.array([rec.images[i].cam_from_world().rotation.matrix() for i in ids])
+    ts = np.array([rec.images[i].cam_from_world().translation for i in ids])
+    at = {iid: j for j, iid in enumerate(ids)}
+    c = X.mean(0)
+
+    def project(xi):  # the model moved by S(xi) = the GCPs moved by S^-1, about c
+        R, s = Rotation.from_rotvec(xi[:3]).as_matrix(), np.exp(xi[6])
+        Xi = (X - c - xi[3:6]) @ R / s + c
+        out = []
+        for k, iid in obs:
+            p = Rs[at[iid]] @ Xi[k] + ts[at[iid]]
+            out.append([300.0 * p[0] / p[2] + 160.0, 300.0 * p[1] / p[2] + 120.0])
+        return np.array(out)
+
+    rng = np.random.default_rng(0)
+    C = np.array([rec.images[i].projection_center() for i in ids])
+    moves, sig = [], []
+    for _ in range(300):
+        uv = true_uv + rng.normal(0, 0.7, true_uv.shape)
+        q = QaInputs(np.zeros((0, 3)), np.zeros((0, 3)), None,
+                     gcps={f"g{k}": [(uv[j], iid, X[k]) for j, (kk, iid) in enumerate(obs) if kk == k] for k in range(len(pts))})  # fmt: skip
+        sig.append([camera_sigma(rec, q)[rec.images[i].name] for i in ids])
+        xi = least_squares(lambda x, uv=uv: (project(x) - uv).ravel(), np.zeros(7), x_scale=1e-3).x
+        R, s = Rotation.from_rotvec(xi[:3]).as_matrix(), np.exp(xi[6])
+        moves.append(np.linalg.norm(s * (C - c) @ R.T + c + xi[3:6] - C, axis=1))
+    mc = np.sqrt(np.mean(np.square(moves), axis=0))
+    pred = np.mean(sig, axis=0)
+    assert np.all(np.abs(pred / mc - 1) < 0.15), (pred, mc)
+    assert mc.max() > 1e-3  # the GCPs do leave the cameras some freedom
+
+
+def test_camera_sigma_needs_three_gcps():
+    import pycolmap
+
+    from uavid3d.builder.georeg_qa import QaInputs, camera_sigma
+
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 4, 50
+    pycolmap.set_random_seed(0)
+    rec = pycolmap.synthesize_dataset(o)
+    ids = sorted(rec.reg_image_ids())
+    X = [rec.points3D[p].xyz for p in sorted(rec.points3D)[:2]]
+    q = QaInputs(np.zeros((0, 3)), np.zeros((0, 3)), None,
+                 gcps={f"g{k}": [(rec.images[i].project_point(x), i, x) for i in ids[:2]] for k, x in enumerate(X)})
+    assert camera_sigma(rec, q) == {}

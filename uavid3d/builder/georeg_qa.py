@@ -18,6 +18,15 @@ Residuals (world frame, after the alignment):
   and vertically after removing the sequence's median (GPS altitude carries a constant bias
   that the LiDAR measures better); the sequence figure is the largest frame's.
 
+* ``camera_sigma_m`` (per frame): how well the GCPs pin the camera centre, as a 1-sigma 3D
+  figure: the similarity (rotation, translation, scale) by which the whole model could still
+  move with the GCPs' observations as the only hold, its covariance from those observations
+  (pixel noise = their RMS residual), carried to the camera centre. A camera 80 m from the
+  ground sees a small rotation about the GCPs' centroid as a shift of decimetres. Reported,
+  and gated only where ``georef.qa.camera_sigma_m`` is set. On 40 synthetic scenes the median
+  camera error was 0.90x this figure (a 3D Gaussian's median: 0.89 sigma), so it is what the
+  remaining camera error is made of.
+
 A sequence out of bounds is **split off**: its observations of points that other sequences
 also see are removed (those ties are what merged it wrongly), and it is aligned on its own:
 a similarity from its own GCPs (or flight-log positions), then rigid robust refinement to the
@@ -34,12 +43,14 @@ import numpy as np
 
 from .icp import apply_sim3, robust_refine, sim3_from_matrix, sim3_to_matrix
 
-__all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "gate", "split_and_realign", "frame_quality"]
+__all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "gate", "split_and_realign", "frame_quality",
+           "camera_sigma"]
 
 # Bounds of a publishable geometry (recipe: georef.qa). The flight-log bound is loose on
 # purpose: GPS is metres off frame to frame (white noise plus a wandering bias), while a
 # wrongly merged sequence is off by tens of metres.
-QA_DEFAULTS = {"lidar_offset_m": 0.3, "gcp_rmse_m": 0.2, "flightlog_max_m": 5.0, "min_gcps": 3}
+QA_DEFAULTS = {"lidar_offset_m": 0.3, "gcp_rmse_m": 0.2, "flightlog_max_m": 5.0, "min_gcps": 3,
+               "camera_sigma_m": None}  # None: reported, not gated
 
 
 @dataclass
@@ -102,12 +113,14 @@ def residuals(rec, q: QaInputs) -> tuple[dict, dict]:
         for el in rec.points3D[p].track.elements:
             seen.setdefault(int(el.image_id), []).append(k)
     gcp = _gcp_ground_errors(rec, q)
+    sigma = camera_sigma(rec, q)
     frames: dict[str, dict] = {}
     for name, im in sorted(images.items()):
         idx = sorted(set(seen.get(im.image_id, [])))
         px = [e[1] for e in gcp.get(name, [])]
         frames[name] = {"lidar_offset_m": float(np.median(d[idx])) if len(idx) >= MIN_POINTS else None,
-                        "points": len(idx), "gcp_reproj_px": float(np.median(px)) if px else None}  # fmt: skip
+                        "points": len(idx), "gcp_reproj_px": float(np.median(px)) if px else None,
+                        "camera_sigma_m": sigma.get(name)}  # fmt: skip
     per_seq: dict[str, dict] = {}
     for seq in sorted(set(q.sequence_of[n] for n in images)):
         names = [n for n in images if q.sequence_of[n] == seq]
@@ -116,6 +129,55 @@ def residuals(rec, q: QaInputs) -> tuple[dict, dict]:
 
 
 MIN_POINTS = 30  # SfM points a frame needs for its LiDAR offset
+
+
+def camera_sigma(rec, q: QaInputs, min_gcps: int = 3) -> dict[str, float]:
+    """Per image name: the 1-sigma 3D uncertainty (m) of the camera centre that the GCP
+    observations leave, the model moving as one body (module docstring); empty with fewer
+    than ``min_gcps`` GCPs seen twice. First order in the similarity's 7 parameters
+    (rotation vector, translation, log scale; about the GCPs' centroid), written out here:
+    pycolmap's ``estimate_ba_covariance`` does not see constant points (camera sigmas of 1-3 m
+    on the GCP-held problem)."""
+    views = [(uv, iid, np.asarray(X, dtype=np.float64)) for _, v in sorted(q.gcps.items())
+             if len({iid for _, iid, _ in v}) >= 2 for uv, iid, X in v]  # fmt: skip
+    if len({tuple(X) for _, _, X in views}) < min_gcps:
+        return {}
+    c = np.mean([X for _, _, X in views], axis=0)
+    rows, res = [], []
+    for uv, iid, X in views:
+        im = rec.images[iid]
+        T = im.cam_from_world()
+        R = T.rotation.matrix()
+        p = R @ X + np.asarray(T.translation)
+        xy = im.project_point(X)
+        if xy is None or p[2] <= 0:
+            continue
+        cam = rec.cameras[im.camera_id]  # PINHOLE: the model is undistorted
+        fx, fy = float(cam.focal_length_x), float(cam.focal_length_y)
+        duv_dp = np.array([[fx / p[2], 0.0, -fx * p[0] / p[2] ** 2], [0.0, fy / p[2], -fy * p[1] / p[2] ** 2]])
+        # Moving the model by S is moving the fixed GCP by S^-1: dX = -(w x (X-c) + t + l (X-c)).
+        dX = np.hstack([_skew(X - c), -np.eye(3), -(X - c)[:, None]])
+        rows.append(duv_dp @ R @ dX)
+        res.append(np.asarray(xy) - np.asarray(uv))
+    if len(rows) < 4:
+        return {}
+    J = np.concatenate(rows)
+    r = np.concatenate(res)
+    dof = max(len(r) - 7, 1)
+    N = J.T @ J
+    if np.linalg.cond(N) > 1e12:
+        return {}
+    cov = (r @ r / dof) * np.linalg.inv(N)
+    out = {}
+    for iid in sorted(rec.reg_image_ids()):
+        C = rec.images[iid].projection_center()
+        JC = np.hstack([-_skew(C - c), np.eye(3), (C - c)[:, None]])
+        out[rec.images[iid].name] = float(np.sqrt(max(np.trace(JC @ cov @ JC.T), 0.0)))
+    return out
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
 
 
 def _sequence_figures(q, names, frames, d, seen, images, gcp) -> dict:
@@ -129,6 +191,9 @@ def _sequence_figures(q, names, frames, d, seen, images, gcp) -> dict:
            "gcps": len({e[0] for e in g}), "gcp_observations": len(g),
            "gcp_rmse_m": float(np.sqrt(np.mean([e[2] ** 2 for e in g]))) if g else None,
            "gcp_rmse_px": float(np.sqrt(np.mean([e[1] ** 2 for e in g]))) if g else None}  # fmt: skip
+    sig = [frames[n]["camera_sigma_m"] for n in names if frames[n].get("camera_sigma_m") is not None]
+    if sig:
+        out["camera_sigma_median_m"], out["camera_sigma_max_m"] = float(np.median(sig)), float(np.max(sig))
     fl = [n for n in names if n in q.flightlog]
     if fl:
         r = np.array([images[n].projection_center() - q.flightlog[n] for n in fl])
@@ -158,6 +223,8 @@ def gate(per_seq: dict, thresholds) -> dict[str, list[str]]:
             bad.append(f"SfM->LiDAR offset up to {_fmt(s.get('lidar_offset_max_m'))} m > {t['lidar_offset_m']} m")
         if s.get("gcp_rmse_m") is not None and s["gcps"] >= t["min_gcps"] and s["gcp_rmse_m"] > t["gcp_rmse_m"]:
             bad.append(f"GCP RMSE {s['gcp_rmse_m']:.3f} m > {t['gcp_rmse_m']} m ({s['gcps']} GCPs)")
+        if t.get("camera_sigma_m") is not None and s.get("camera_sigma_max_m", 0.0) > t["camera_sigma_m"]:
+            bad.append(f"GCP-limited camera sigma up to {s['camera_sigma_max_m']:.3f} m > {t['camera_sigma_m']} m")
         for k in ("flightlog_max_dxy_m", "flightlog_max_dz_m"):
             if s.get(k) is not None and s[k] > t["flightlog_max_m"]:
                 what = "horizontal" if "dxy" in k else "vertical (bias removed)"
@@ -172,8 +239,8 @@ def _fmt(v) -> str:
 
 def frame_quality(frames: dict) -> dict[str, dict]:
     """The ``frames.csv`` quality columns of each image name (None: not measured)."""
-    keys = ("georeg_residual_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m")
-    src = ("lidar_offset_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m")
+    keys = ("georeg_residual_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m", "camera_sigma_m")
+    src = ("lidar_offset_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m", "camera_sigma_m")
     return {n: {k: f.get(s) for k, s in zip(keys, src, strict=True)} for n, f in frames.items()}
 
 

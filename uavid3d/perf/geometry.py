@@ -71,7 +71,12 @@ def geometry_case(out: Path, preset: str, seed: int, frames: int, size, *, full:
         root = out / "work" / "build" / recipe.scene
         if (root / "georeg" / "georeg.json").exists():
             sc.update(camera_errors(root, raw / "gt" / recipe.scene))
+            fq = json.loads((root / "georeg" / "georeg.json").read_text()).get("frame_quality", {})
+            sc["sigmas_m"] = [q["camera_sigma_m"] for q in fq.values() if q.get("camera_sigma_m") is not None]
+            sc["sigma_m"] = float(np.median(sc["sigmas_m"])) if sc["sigmas_m"] else None
         row["scenes"][recipe.scene] = sc
+    sig = [e for s in row["scenes"].values() for e in s.pop("sigmas_m", [])]
+    row["sigma_m"] = float(np.median(sig)) if sig else None  # the GCP-limited camera sigma (georeg_qa)
     errs = [e for s in row["scenes"].values() for e in s.pop("errors_m", [])]
     row["published"] = all(s["published"] for s in row["scenes"].values())
     row["median_m"] = float(np.median(errs)) if errs else None  # over every frame of the build
@@ -81,22 +86,26 @@ def geometry_case(out: Path, preset: str, seed: int, frames: int, size, *, full:
 
 def markdown_table(rows: list[dict]) -> str:
     """The README table: one line per case and scene."""
-    lines = ["| preset | seed | frames/seq | scene | published | registered | median (m) | max (m) | gate |",
-             "|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| preset | seed | frames/seq | scene | published | registered | median (m) | max (m) | GCP sigma (m) | gate |",
+             "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         lines.append(f"| {r['preset']} | {r['seed']} | {r['frames']} | **all** | {'yes' if r['published'] else 'no'} | "
-                     f"| {_m(r['median_m'])} | {_m(r['max_m'])} | |")  # fmt: skip
+                     f"| {_m(r['median_m'])} | {_m(r['max_m'])} | {_m(r.get('sigma_m'))} | |")  # fmt: skip
         for name, s in r["scenes"].items():
-            med = "-" if s.get("median_m") is None else f"{s['median_m']:.3f}"
-            mx = "-" if s.get("max_m") is None else f"{s['max_m']:.3f}"
             lines.append(f"| {r['preset']} | {r['seed']} | {r['frames']} | {name} | {'yes' if s['published'] else 'no'} "
-                         f"| {s.get('registered', 0)}/{s.get('frames', '?')} | {med} | {mx} "
-                         f"| {'; '.join(s['failures']) or 'passed'} |")  # fmt: skip
+                         f"| {s.get('registered', 0)}/{s.get('frames', '?')} | {_m(s.get('median_m'))} | {_m(s.get('max_m'))} "
+                         f"| {_m(s.get('sigma_m'))} | {'; '.join(s['failures']) or 'passed'} |")  # fmt: skip
     ok = sum(r["published"] for r in rows)
     good = sum(r["published"] and r["median_m"] is not None and r["median_m"] <= 0.1 and r["max_m"] <= 0.3 for r in rows)
     lines.append("")
     lines.append(f"{ok} of {len(rows)} builds published every scene; {good} of {len(rows)} published with every camera "
                  "within 0.3 m of the truth and the median within 0.1 m.")
+    pairs = [(s["median_m"], s["sigma_m"]) for r in rows for s in r["scenes"].values()
+             if s.get("median_m") is not None and s.get("sigma_m")]  # fmt: skip
+    if pairs:
+        ratio = float(np.median([m / g for m, g in pairs]))
+        lines.append(f"Median camera error / median GCP-limited sigma over {len(pairs)} scenes: {ratio:.2f} "
+                     "(a 3D Gaussian's median is 0.89 sigma).")  # fmt: skip
     return "\n".join(lines) + "\n"
 
 

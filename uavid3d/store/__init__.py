@@ -53,9 +53,10 @@ FRAME_COLUMNS = (
 FRAME_KINDS = ("dense", "sparse")
 # Optional per-frame geometry quality (written by built scenes; NaN: not measured), after
 # FRAME_COLUMNS: the frame's LiDAR offset (median signed point-to-plane distance of its SfM
-# points, m), the median reprojection error of the surveyed GCPs it sees (px), and its camera
-# centre minus the flight log, horizontally and vertically with the sequence's bias removed (m).
-QUALITY_COLUMNS = ("georeg_residual_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m")
+# points, m), the median reprojection error of the surveyed GCPs it sees (px), its camera
+# centre minus the flight log, horizontally and vertically with the sequence's bias removed (m),
+# and the GCP-limited 1-sigma uncertainty of its camera centre (m, docs/conventions.md).
+QUALITY_COLUMNS = ("georeg_residual_m", "gcp_reproj_px", "flightlog_dxy_m", "flightlog_dz_m", "camera_sigma_m")
 
 
 class StoreError(InputError):
