@@ -35,8 +35,10 @@ sfm:
   # The incremental mapper (this preset's), not oblique-global: on the build cost curve
   # (`uavid3d perf --build`, flat-urban-a at 384x768, README) its SfM took 0.62-0.64x the
   # global mapper's CPU time at 24, 48 and 96 frames a scene, with every frame registered and
-  # the same camera error after georeferencing (median 0.05-0.07 m), and its cost per frame
-  # grew no faster (x1.24 vs x1.20 from 24 to 96 frames). Beyond 96 frames it is unmeasured.
+  # the same camera error after georeferencing (median 0.05-0.07 m); at 384 frames (a 480 m
+  # forward pass) it cost about the same (1204 vs 1081 CPU s) and bent that pass far less
+  # (0.88 m max against the truth, the global mapper 13.5 m), and a UAVid scene is hundreds
+  # of frames.
   camera_mode: per_sequence        # zoom and focus may differ between flights
 georef:
   preset: gcp-icp
