@@ -11,7 +11,7 @@ import numpy as np
 import pycolmap
 import pytest
 
-from uavid3d.builder.sfm import prior_bundle_adjustment
+from uavid3d.builder.sfm_priors import prior_bundle_adjustment
 
 
 def _synthetic(seed: int = 0):
@@ -74,7 +74,8 @@ def test_sfm_with_flightlog_priors_is_metric_and_near_the_flown_track(small_worl
     from uavid3d.builder.frames import read_frames_json
     from uavid3d.builder.pipeline import run_build
     from uavid3d.builder.recipe import load_recipe
-    from uavid3d.builder.sfm import pose_priors, resolve_conf
+    from uavid3d.builder.sfm import resolve_conf
+    from uavid3d.builder.sfm_priors import pose_priors
 
     r = load_recipe(TINY_RECIPE, inputs=small_world, scene="tiny-a")
     r.frames.size = [192, 384]
@@ -110,7 +111,8 @@ def test_sfm_with_flightlog_priors_is_metric_and_near_the_flown_track(small_worl
 
 
 def test_pose_priors_modes(tiny_recipe, tiny_world):
-    from uavid3d.builder.sfm import resolve_conf, uses_priors
+    from uavid3d.builder.sfm import resolve_conf
+    from uavid3d.builder.sfm_priors import uses_priors
     from uavid3d.errors import InputError
 
     conf = resolve_conf("fast")

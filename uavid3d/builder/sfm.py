@@ -54,12 +54,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InputError
 from ..store import atomic_write_bytes, atomic_write_json
 from .common import BuildError, colmap_reconstruction_stats, native_log
+from .sfm_priors import prior_bundle_adjustment, write_priors
+from .sfm_undistort import undistort_task
 
-__all__ = ["PRESETS", "confs", "main", "sequential_pairs", "build_vocab_tree", "prior_bundle_adjustment", "pose_priors",
-           "uses_priors"]
+__all__ = ["PRESETS", "confs", "main", "sequential_pairs", "build_vocab_tree"]
 
 _BASE = {
     "mapper": "incremental",
@@ -246,8 +246,10 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
     shutil.rmtree(models_dir, ignore_errors=True)
     Path(models_dir).mkdir(parents=True)
     sigma = np.asarray(conf["prior_sigma_m"], dtype=np.float64)
-    if priors:
-        _write_priors(db_path, priors, sigma)
+    if priors and conf["mapper"] != "global":
+        # Only the incremental mapper reads them; the global one gets the database it always
+        # had, and the priors after it (prior_bundle_adjustment).
+        write_priors(db_path, priors, sigma)
     with native_log(log):
         pycolmap.set_random_seed(int(conf["seed"]))
         if conf["mapper"] == "global":
@@ -289,8 +291,9 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
     best = order[0]
     held = None
     if priors and conf["mapper"] == "global":
-        held = prior_bundle_adjustment(recs[best], priors, sigma, float(conf["prior_ransac_m"]),
-                                       refine_intrinsics=refine_intrinsics)  # fmt: skip
+        with native_log(log):
+            held = prior_bundle_adjustment(recs[best], priors, sigma, float(conf["prior_ransac_m"]),
+                                           refine_intrinsics=refine_intrinsics)  # fmt: skip
     keep = Path(models_dir).parent / keep_as
     shutil.rmtree(keep, ignore_errors=True)
     keep.mkdir()
@@ -303,103 +306,6 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
                               "mapper": "incremental (use_prior_position)" if conf["mapper"] != "global"
                               else "global, then the pose-prior bundle adjuster", **(held or {})}  # fmt: skip
     return out
-
-
-def _write_priors(db_path: str, priors: dict, sigma: np.ndarray) -> None:
-    """One Cartesian position prior per image of the database that has one."""
-    import pycolmap
-
-    cov = np.diag(sigma**2)
-    db = pycolmap.Database.open(db_path)
-    try:
-        db.clear_pose_priors()
-        for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
-            p = priors.get(im.name)
-            if p is not None:
-                db.write_pose_prior(pycolmap.PosePrior(
-                    corr_data_id=im.data_id, position=np.asarray(p, dtype=np.float64), position_covariance=cov,
-                    coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))  # fmt: skip
-    finally:
-        db.close()
-
-
-def prior_bundle_adjustment(rec, priors: dict, sigma, ransac_m: float, *, refine_intrinsics: bool = False) -> dict:
-    """Align ``rec`` onto the camera-position ``priors`` (``{image name: xyz}``; a robust Sim3,
-    inliers within ``ransac_m``) and adjust it with pycolmap's pose-prior bundle adjuster:
-    reprojection (Cauchy, 1 px) plus each prior's Mahalanobis distance (``sigma`` per axis),
-    in place. For models whose mapper had no prior term (the global one)."""
-    import pycolmap
-
-    cov = np.diag(np.asarray(sigma, dtype=np.float64) ** 2)
-    pp = []
-    for iid in sorted(rec.reg_image_ids()):
-        im = rec.images[iid]
-        if im.name in priors:
-            pp.append(pycolmap.PosePrior(corr_data_id=im.data_id, position=np.asarray(priors[im.name], dtype=np.float64),
-                                         position_covariance=cov,
-                                         coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))  # fmt: skip
-    if len(pp) < 3:
-        return {"adjusted": False, "why": f"{len(pp)} registered frames have a prior (3 needed)"}
-    cfg = pycolmap.BundleAdjustmentConfig()
-    for iid in sorted(rec.reg_image_ids()):
-        cfg.add_image(iid)
-    opts = pycolmap.BundleAdjustmentOptions()
-    if not refine_intrinsics:
-        for cid in sorted(rec.cameras):
-            cfg.set_constant_cam_intrinsics(cid)
-        opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
-    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    opts.ceres.loss_function_scale = 1.0
-    opts.ceres.solver_options.function_tolerance = 1e-6
-    opts.ceres.solver_options.num_threads = 1  # bitwise repeatable
-    opts.print_summary = False
-    po = pycolmap.PosePriorBundleAdjustmentOptions()
-    po.alignment_ransac.max_error = float(ransac_m)
-    po.alignment_ransac.random_seed = 0
-    po.ceres.prior_position_loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    summary = pycolmap.create_pose_prior_bundle_adjuster(opts, po, cfg, pp, rec).solve()
-    rec.update_point_3d_errors()
-    res = np.array([np.linalg.norm(rec.images[iid].projection_center() - priors[rec.images[iid].name])
-                    for iid in sorted(rec.reg_image_ids()) if rec.images[iid].name in priors])  # fmt: skip
-    return {"adjusted": True, "termination": str(getattr(summary, "termination_type", "")).split(".")[-1],
-            "prior_residual_median_m": float(np.median(res)), "prior_residual_max_m": float(np.max(res))}  # fmt: skip
-
-
-def _undistort_task(model_dir: str, image_dir: str, out_dir: str, out_hw, log: str) -> dict:
-    """Undistort the kept model (``model_dir``, self-calibrated) and its images with COLMAP,
-    resize to the output size (K and keypoints scaled by the same factors) and write
-    ``out_dir/model`` and ``out_dir/images``. Reruns from scratch: its input is never touched."""
-    import cv2
-    import pycolmap
-
-    from .frames import _write_png
-
-    tmp = Path(out_dir) / "_undistorted"
-    shutil.rmtree(tmp, ignore_errors=True)
-    with native_log(log):
-        pycolmap.undistort_images(str(tmp), model_dir, image_dir, output_type="COLMAP", num_threads=1)
-    rec = pycolmap.Reconstruction(str(tmp / "sparse"))
-    H, W = out_hw
-    src = pycolmap.Reconstruction(model_dir)
-    distorted = {int(cid): {"model": cam.model.name, "width": int(cam.width), "height": int(cam.height),
-                            "params": [float(p) for p in cam.params]} for cid, cam in src.cameras.items()}  # fmt: skip
-    scale = {}
-    for cid, cam in rec.cameras.items():
-        scale[cid] = (W / cam.width, H / cam.height)
-        cam.rescale(W, H)  # pycolmap scales focal lengths and principal point
-    for im in rec.images.values():
-        sx, sy = scale[im.camera_id]
-        for p in im.points2D:
-            p.xy = np.array([p.xy[0] * sx, p.xy[1] * sy])
-        img = cv2.imread(str(tmp / "images" / im.name), cv2.IMREAD_COLOR)
-        img = cv2.resize(img, (W, H), interpolation=cv2.INTER_AREA)
-        _write_png(Path(out_dir) / "images" / im.name, cv2.cvtColor(img, cv2.COLOR_BGR2RGB), 3)
-    final = Path(out_dir) / "model"
-    shutil.rmtree(final, ignore_errors=True)
-    final.mkdir()
-    rec.write_binary(str(final))
-    shutil.rmtree(tmp)
-    return {"distorted_cameras": distorted}
 
 
 # -- the stage -------------------------------------------------------------------------------
@@ -520,31 +426,6 @@ def _match(executor, work: Path, db: str, names_by_seq: dict, conf: dict, log: s
     executor.run(_match_task, db, str(work / "pairs.txt"), vocab, conf, log)
 
 
-def uses_priors(recipe, conf: dict) -> bool:
-    """Whether the mapping of ``recipe`` with ``conf`` is held by flight-log priors."""
-    mode = conf["pose_priors"]
-    has_log = recipe.georef is not None and recipe.georef.flightlog is not None
-    if mode == "flightlog" and not has_log:
-        raise InputError(f"{recipe.name}: sfm.pose_priors is 'flightlog' but the recipe has no georef.flightlog")
-    return mode == "flightlog" or (mode == "auto" and has_log)
-
-
-def pose_priors(recipe, frames_info: dict, conf: dict) -> dict | None:
-    """The mapper's camera-position priors (``conf["pose_priors"]``): the flight log's position
-    of each frame in the scene CRS, minus their centre rounded to 100 m (a local frame that
-    keeps COLMAP's coordinates small), ``{image name: [x, y, z]}``; None without priors."""
-    from .georeg_init import flightlog_positions
-
-    if not uses_priors(recipe, conf):
-        return None
-    pos = flightlog_positions(recipe, frames_info, np.zeros(3))
-    if not pos:
-        raise InputError(f"{recipe.name}: no sampled frame has a flight-log position (check georef.flightlog: "
-                         "the files' image names, frame numbers or time offset)")  # fmt: skip
-    c = np.round(np.mean(list(pos.values()), axis=0) / 100.0) * 100.0
-    return {n: [float(v) for v in p - c] for n, p in sorted(pos.items())}
-
-
 def _summary(out: Path, conf: dict, names_by_seq: dict, calibrated: bool, distorted) -> dict:
     import pycolmap
 
@@ -611,7 +492,7 @@ def main(conf: dict, frames_dir: Path, out: Path, overwrite: bool = False, *, ex
 
 def _undistort(executor, out: Path, work: Path, image_dir: str, out_hw, log: str) -> None:
     """The undistort step: images and model written in the attempt folder, then moved."""
-    res = executor.run(_undistort_task, str(out / "model_distorted"), image_dir, str(work), out_hw, log)
+    res = executor.run(undistort_task, str(out / "model_distorted"), image_dir, str(work), out_hw, log)
     atomic_write_json(work / "distorted_cameras.json", res)
     for r in ("images", "model", "distorted_cameras.json"):
         _replace(work / r, out / r)

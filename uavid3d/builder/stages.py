@@ -59,14 +59,14 @@ def _sfm_conf(r: Recipe) -> dict:
 
 
 def _sfm_params(r: Recipe) -> dict:
-    from .sfm import uses_priors
+    from .sfm_priors import uses_priors
 
     conf = _sfm_conf(r)
     return conf | ({"prior_flightlog": _asdict(r.georef.flightlog)} if uses_priors(r, conf) else {})
 
 
 def _sfm_inputs(r: Recipe) -> list[Path]:
-    from .sfm import uses_priors
+    from .sfm_priors import uses_priors
 
     if not uses_priors(r, _sfm_conf(r)):
         return []
@@ -75,7 +75,8 @@ def _sfm_inputs(r: Recipe) -> list[Path]:
 
 def _sfm_run(b: Build, out: Path) -> dict:
     from .frames import read_frames_json
-    from .sfm import main, pose_priors
+    from .sfm import main
+    from .sfm_priors import pose_priors
 
     conf = _sfm_conf(b.recipe)
     priors = None if (out / "sfm.json").exists() else pose_priors(b.recipe, read_frames_json(b.dir("frames")), conf)
