@@ -122,3 +122,30 @@ def test_pose_priors_modes(tiny_recipe, tiny_world):
     assert not uses_priors(no_log, conf)
     with pytest.raises(InputError, match="no georef.flightlog"):
         uses_priors(no_log, conf | {"pose_priors": "flightlog"})
+
+
+@pytest.mark.parametrize("mode", ["auto", "none"])
+def test_a_changed_flight_log_rebuilds_sfm_only_when_it_holds_the_mapping(tiny_world, tmp_path, mode):
+    """The flight log is an input of the sfm stage exactly when its positions are priors: one
+    GPS row edited, SfM is rebuilt with priors and stays cached without them."""
+    import shutil
+
+    from test_build_support import TINY_RECIPE
+
+    from uavid3d.builder.pipeline import run_build
+    from uavid3d.builder.recipe import load_recipe
+
+    world = tmp_path / "world"
+    shutil.copytree(tiny_world, world)
+    r = load_recipe(TINY_RECIPE, inputs=world, scene="tiny-a")
+    r.sfm = dataclasses.replace(r.sfm, pose_priors=mode)
+    wd = tmp_path / "w"
+    assert run_build(r, wd, until="sfm").stages["sfm"]["status"] == "built"
+    log = world / "flightlog" / "seq1.csv"
+    lines = log.read_text().splitlines()
+    head = lines[0].split(",")
+    row = lines[2].split(",")
+    row[head.index("lat")] = f"{float(row[head.index('lat')]) + 1e-5:.8f}"  # ~1 m north
+    log.write_text("\n".join([*lines[:2], ",".join(row), *lines[3:]]) + "\n")
+    again = run_build(r, wd, until="sfm").stages["sfm"]["status"]
+    assert again == ("built" if mode == "auto" else "cached")
