@@ -12,6 +12,7 @@ import cv2
 import numpy as np
 import pycolmap
 import pytest
+from test_build_support import synthetic_reconstruction
 
 from uavid3d.builder import frames as frames_stage
 from uavid3d.builder import sparse as sparse_stage
@@ -111,13 +112,7 @@ def test_undistortion_moves_points_where_the_new_K_says(tmp_path):
 
 
 def test_sparse_depth_on_a_synthetic_reconstruction(tmp_path):
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 6, 400
-    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
-    o.camera_params = [300.0, 300.0, 160.0, 120.0]
-    o.camera_width, o.camera_height = 320, 240
-    pycolmap.set_random_seed(0)
-    rec = pycolmap.synthesize_dataset(o)
+    rec = synthetic_reconstruction(6, 400)
     for pid in sorted(rec.points3D)[:50]:  # points the reprojection-error filter drops
         rec.points3D[pid].error = 3.0
     (tmp_path / "georeg" / "model").mkdir(parents=True)

@@ -18,6 +18,20 @@ def generate_world(preset: str, out: Path, **kw) -> Path:
     return generate(preset, out, seed=kw.pop("seed", 0), progress=False, **kw)
 
 
+def synthetic_reconstruction(frames: int, points: int, seed: int = 0):
+    """pycolmap's synthetic model: one camera (PINHOLE f=300 px, 320x240) seeing ``points``
+    points from ``frames`` frames, noise-free observations."""
+    import pycolmap
+
+    o = pycolmap.SyntheticDatasetOptions()
+    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, frames, points
+    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
+    o.camera_params = [300.0, 300.0, 160.0, 120.0]
+    o.camera_width, o.camera_height = 320, 240
+    pycolmap.set_random_seed(seed)
+    return pycolmap.synthesize_dataset(o)
+
+
 def manifest(workdir: Path, scene: str = "tiny-a") -> dict:
     return json.loads((Path(workdir) / "dataset" / scene / "MANIFEST.json").read_text())
 

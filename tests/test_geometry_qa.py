@@ -11,7 +11,7 @@ import warnings
 
 import numpy as np
 import pytest
-from test_build_support import TINY_RECIPE, run_cli
+from test_build_support import TINY_RECIPE, run_cli, synthetic_reconstruction
 
 
 def _break_merge(sfm_src, sfm_dst, sequence: str, frames_info) -> None:
@@ -223,19 +223,12 @@ def test_camera_sigma_is_the_spread_of_the_gcp_held_similarity():
     """``camera_sigma``'s linearised figure against a Monte Carlo of the thing it describes:
     noisy GCP observations (0.7 px), the model's similarity re-solved from them each time
     (nonlinear least squares, scipy), the camera centres' RMS displacement. Within 15 %."""
-    import pycolmap
     from scipy.optimize import least_squares
     from scipy.spatial.transform import Rotation
 
     from uavid3d.builder.georeg_qa import QaInputs, camera_sigma
 
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 6, 200
-    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
-    o.camera_params = [300.0, 300.0, 160.0, 120.0]
-    o.camera_width, o.camera_height = 320, 240
-    pycolmap.set_random_seed(3)
-    rec = pycolmap.synthesize_dataset(o)
+    rec = synthetic_reconstruction(6, 200, seed=3)
     ids = sorted(rec.reg_image_ids())
     pts = [p for p in sorted(rec.points3D) if rec.points3D[p].track.length() >= 3][:5]
     X = np.array([rec.points3D[p].xyz for p in pts])
@@ -273,14 +266,10 @@ def test_camera_sigma_is_the_spread_of_the_gcp_held_similarity():
 
 
 def test_camera_sigma_needs_three_gcps():
-    import pycolmap
 
     from uavid3d.builder.georeg_qa import QaInputs, camera_sigma
 
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 4, 50
-    pycolmap.set_random_seed(0)
-    rec = pycolmap.synthesize_dataset(o)
+    rec = synthetic_reconstruction(4, 50)
     ids = sorted(rec.reg_image_ids())
     X = [rec.points3D[p].xyz for p in sorted(rec.points3D)[:2]]
     q = QaInputs(np.zeros((0, 3)), np.zeros((0, 3)), None,

@@ -10,18 +10,13 @@ import json
 import numpy as np
 import pycolmap
 import pytest
+from test_build_support import synthetic_reconstruction
 
 from uavid3d.builder.sfm_priors import prior_bundle_adjustment
 
 
 def _synthetic(seed: int = 0):
-    o = pycolmap.SyntheticDatasetOptions()
-    o.num_rigs, o.num_frames_per_rig, o.num_points3D = 1, 8, 500
-    o.camera_model_id = pycolmap.CameraModelId.PINHOLE
-    o.camera_params = [300.0, 300.0, 160.0, 120.0]
-    o.camera_width, o.camera_height = 320, 240
-    pycolmap.set_random_seed(seed)
-    return pycolmap.synthesize_dataset(o)
+    return synthetic_reconstruction(8, 500, seed)
 
 
 def _centres(rec) -> dict:

@@ -24,7 +24,7 @@ Residuals (world frame, after the alignment):
   (pixel noise = their RMS residual), carried to the camera centre. A camera 80 m from the
   ground sees a small rotation about the GCPs' centroid as a shift of decimetres. Reported,
   and gated only where ``georef.qa.camera_sigma_m`` is set. On 40 synthetic scenes the median
-  camera error was 0.90x this figure (a 3D Gaussian's median: 0.89 sigma), so it is what the
+  camera error was 0.89x this figure (a 3D Gaussian's median: 0.89 sigma), so it is what the
   remaining camera error is made of.
 
 A sequence out of bounds is **split off**: its observations of points that other sequences
@@ -164,15 +164,17 @@ def camera_sigma(rec, q: QaInputs, min_gcps: int = 3) -> dict[str, float]:
     J = np.concatenate(rows)
     r = np.concatenate(res)
     dof = max(len(r) - 7, 1)
-    N = J.T @ J
+    # einsum, not BLAS: the figure goes into frames.csv, and a BLAS sum split over another
+    # number of threads would change its last bits (and the MANIFEST) between processes.
+    N = np.einsum("ki,kj->ij", J, J)
     if np.linalg.cond(N) > 1e12:
         return {}
-    cov = (r @ r / dof) * np.linalg.inv(N)
+    cov = (np.einsum("i,i->", r, r) / dof) * np.linalg.inv(N)
     out = {}
     for iid in sorted(rec.reg_image_ids()):
         C = rec.images[iid].projection_center()
         JC = np.hstack([-_skew(C - c), np.eye(3), (C - c)[:, None]])
-        out[rec.images[iid].name] = float(np.sqrt(max(np.trace(JC @ cov @ JC.T), 0.0)))
+        out[rec.images[iid].name] = float(np.sqrt(max(np.einsum("ij,jk,ik->", JC, cov, JC), 0.0)))
     return out
 
 
