@@ -40,6 +40,8 @@ sfm:
   # (0.88 m max against the truth, the global mapper 13.5 m), and a UAVid scene is hundreds
   # of frames.
   camera_mode: per_sequence        # zoom and focus may differ between flights
+  # pose_priors: auto (default): with a georef.flightlog below, its GPS positions hold the
+  # mapping (3 m sigma; docs/conventions.md, "Geometry QA"); none: map without them.
 georef:
   preset: gcp-icp
   # The paper picked point correspondences by hand; write them as an OpenDroneMap GCP file

@@ -19,7 +19,7 @@ A recipe says what a scene is made of and how to build it::
         kind: dense
     frames: {size: [512, 1024], sample_fps: 2, source_fps: 25, kind: sparse}
     camera: {model: PINHOLE, params: [fx, fy, cx, cy], size: [H, W]}   # optional
-    sfm: {preset: sequential-incremental, loop_closure: true}
+    sfm: {preset: sequential-incremental, loop_closure: true}   # pose_priors: auto (the flight log, if any)
     georef:
       gcp: {file: gcp_list.txt, vertical_datum: DHHN2016}
       flightlog: {files: "flightlog/{sequence}.csv", crs: EPSG:4326,
