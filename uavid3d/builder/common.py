@@ -12,7 +12,7 @@ from pathlib import Path
 from ..errors import InputError, UavidError
 
 __all__ = ["BuildError", "RecipeError", "TOOLS", "IMAGE_EXTENSIONS", "list_images", "image_size", "native_log",
-           "colmap_reconstruction_stats"]  # fmt: skip
+           "colmap_reconstruction_stats", "adjustment_options"]  # fmt: skip
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp")
 
@@ -92,3 +92,25 @@ def colmap_reconstruction_stats(rec) -> dict:
         "mean_track_length": float(rec.compute_mean_track_length()) if rec.num_points3D() else 0.0,
         "mean_reprojection_error_px": float(rec.compute_mean_reprojection_error()) if rec.num_points3D() else 0.0,
     }
+
+
+def adjustment_options(*, loss_scale_px: float = 1.0, function_tolerance: float = 1e-6,
+                       max_iterations: int | None = None, refine_intrinsics: bool = False):
+    """pycolmap ``BundleAdjustmentOptions`` of our adjustments after the mapper (GCP-held,
+    prior-held): Cauchy loss at ~1 px, so a few wrong tie points do not outweigh the control;
+    Ceres' own function tolerance (COLMAP's 0 ran every adjustment to its iteration limit:
+    34 s vs 8 s on a 48-frame scene, camera centres equal within 0.1 mm); one thread, so a
+    rerun is bitwise the same; intrinsics fixed unless ``refine_intrinsics``."""
+    import pycolmap
+
+    opts = pycolmap.BundleAdjustmentOptions()
+    if not refine_intrinsics:
+        opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
+    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
+    opts.ceres.loss_function_scale = float(loss_scale_px)
+    if max_iterations is not None:
+        opts.ceres.solver_options.max_num_iterations = int(max_iterations)
+    opts.ceres.solver_options.function_tolerance = float(function_tolerance)
+    opts.ceres.solver_options.num_threads = 1
+    opts.print_summary = False
+    return opts

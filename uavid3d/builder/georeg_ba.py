@@ -15,6 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .common import adjustment_options
+
 __all__ = ["gcp_bundle_adjustment"]
 
 
@@ -43,19 +45,11 @@ def gcp_bundle_adjustment(rec, gcps: dict, *, min_gcps: int = 3, loss_scale_px: 
             track.add_element(iid, im.num_points2D() - 1)
             n_obs += 1
         cfg.add_constant_point(work.add_point3D(np.asarray(views[0][2], dtype=np.float64), track))
-    opts = pycolmap.BundleAdjustmentOptions()
-    opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
     # Cauchy at ~1 px: a few wrong tie points (cars that moved, repeated texture) otherwise
     # outweigh the GCPs; with the squared loss the adjustment took a scene whose cameras were
     # 0.09 m from the truth to 0.15 m, with Cauchy to 0.075 m.
-    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    opts.ceres.loss_function_scale = float(loss_scale_px)
-    opts.ceres.solver_options.max_num_iterations = int(max_iterations)
-    # Ceres' own default; COLMAP's 0 ran every adjustment to max_iterations (34 s on a 48-frame
-    # scene vs 8 s, camera centres equal within 0.1 mm on four scenes).
-    opts.ceres.solver_options.function_tolerance = float(function_tolerance)
-    opts.ceres.solver_options.num_threads = 1  # bitwise repeatable
-    opts.print_summary = False
+    opts = adjustment_options(loss_scale_px=loss_scale_px, function_tolerance=function_tolerance,
+                              max_iterations=max_iterations)  # fmt: skip
     before = _centres(work)
     summary = pycolmap.create_default_bundle_adjuster(opts, cfg, work).solve()
     for iid in rec.reg_image_ids():

@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import InputError
+from .common import adjustment_options
 
 __all__ = ["uses_priors", "pose_priors", "write_priors", "prior_bundle_adjustment"]
 
@@ -40,6 +41,13 @@ def pose_priors(recipe, frames_info: dict, conf: dict) -> dict | None:
     return {n: [float(v) for v in p - c] for n, p in sorted(pos.items())}
 
 
+def _prior(data_id, xyz, cov: np.ndarray):
+    import pycolmap
+
+    return pycolmap.PosePrior(corr_data_id=data_id, position=np.asarray(xyz, dtype=np.float64),
+                              position_covariance=cov, coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN)
+
+
 def write_priors(db_path: str, priors: dict, sigma: np.ndarray) -> None:
     """One Cartesian position prior per image of the database that has one."""
     import pycolmap
@@ -51,9 +59,7 @@ def write_priors(db_path: str, priors: dict, sigma: np.ndarray) -> None:
         for im in sorted(db.read_all_images(), key=lambda im: im.image_id):
             p = priors.get(im.name)
             if p is not None:
-                db.write_pose_prior(pycolmap.PosePrior(
-                    corr_data_id=im.data_id, position=np.asarray(p, dtype=np.float64), position_covariance=cov,
-                    coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))  # fmt: skip
+                db.write_pose_prior(_prior(im.data_id, p, cov))
     finally:
         db.close()
 
@@ -66,28 +72,17 @@ def prior_bundle_adjustment(rec, priors: dict, sigma, ransac_m: float, *, refine
     import pycolmap
 
     cov = np.diag(np.asarray(sigma, dtype=np.float64) ** 2)
-    pp = []
-    for iid in sorted(rec.reg_image_ids()):
-        im = rec.images[iid]
-        if im.name in priors:
-            pp.append(pycolmap.PosePrior(corr_data_id=im.data_id, position=np.asarray(priors[im.name], dtype=np.float64),
-                                         position_covariance=cov,
-                                         coordinate_system=pycolmap.PosePriorCoordinateSystem.CARTESIAN))  # fmt: skip
+    ims = [rec.images[iid] for iid in sorted(rec.reg_image_ids())]
+    pp = [_prior(im.data_id, priors[im.name], cov) for im in ims if im.name in priors]
     if len(pp) < 3:
         return {"adjusted": False, "why": f"{len(pp)} registered frames have a prior (3 needed)"}
     cfg = pycolmap.BundleAdjustmentConfig()
     for iid in sorted(rec.reg_image_ids()):
         cfg.add_image(iid)
-    opts = pycolmap.BundleAdjustmentOptions()
     if not refine_intrinsics:
         for cid in sorted(rec.cameras):
             cfg.set_constant_cam_intrinsics(cid)
-        opts.refine_focal_length = opts.refine_principal_point = opts.refine_extra_params = False
-    opts.ceres.loss_function_type = pycolmap.LossFunctionType.CAUCHY
-    opts.ceres.loss_function_scale = 1.0
-    opts.ceres.solver_options.function_tolerance = 1e-6
-    opts.ceres.solver_options.num_threads = 1  # bitwise repeatable
-    opts.print_summary = False
+    opts = adjustment_options(refine_intrinsics=refine_intrinsics)
     po = pycolmap.PosePriorBundleAdjustmentOptions()
     po.alignment_ransac.max_error = float(ransac_m)
     po.alignment_ransac.random_seed = 0
