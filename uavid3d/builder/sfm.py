@@ -246,13 +246,14 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
     shutil.rmtree(models_dir, ignore_errors=True)
     Path(models_dir).mkdir(parents=True)
     sigma = np.asarray(conf["prior_sigma_m"], dtype=np.float64)
-    if priors and conf["mapper"] != "global":
+    is_global = conf["mapper"] == "global"
+    if priors and not is_global:
         # Only the incremental mapper reads them; the global one gets the database it always
         # had, and the priors after it (prior_bundle_adjustment).
         write_priors(db_path, priors, sigma)
     with native_log(log):
         pycolmap.set_random_seed(int(conf["seed"]))
-        if conf["mapper"] == "global":
+        if is_global:
             opts = pycolmap.GlobalPipelineOptions()
             opts.num_threads = int(conf["mapper_threads"])
             opts.random_seed = int(conf["seed"])
@@ -290,7 +291,7 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
     order = sorted(recs, key=lambda k: (-recs[k].num_reg_images(), k))
     best = order[0]
     held = None
-    if priors and conf["mapper"] == "global":
+    if priors and is_global:
         with native_log(log):
             held = prior_bundle_adjustment(recs[best], priors, sigma, float(conf["prior_ransac_m"]),
                                            refine_intrinsics=refine_intrinsics)  # fmt: skip
@@ -303,8 +304,8 @@ def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_
     out = {"models": report}
     if priors:
         out["pose_priors"] = {"frames": len(priors), "sigma_m": sigma.tolist(),
-                              "mapper": "incremental (use_prior_position)" if conf["mapper"] != "global"
-                              else "global, then the pose-prior bundle adjuster", **(held or {})}  # fmt: skip
+                              "mapper": "global, then the pose-prior bundle adjuster" if is_global
+                              else "incremental (use_prior_position)", **(held or {})}  # fmt: skip
     return out
 
 

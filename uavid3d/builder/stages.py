@@ -65,12 +65,14 @@ def _sfm_params(r: Recipe) -> dict:
     return conf | ({"prior_flightlog": _asdict(r.georef.flightlog)} if uses_priors(r, conf) else {})
 
 
+def _flightlog_files(r: Recipe) -> list[Path]:
+    return [r.resolve(r.georef.flightlog.files.format(sequence=s.name)) for s in r.sequences]
+
+
 def _sfm_inputs(r: Recipe) -> list[Path]:
     from .sfm_priors import uses_priors
 
-    if not uses_priors(r, _sfm_conf(r)):
-        return []
-    return [r.resolve(r.georef.flightlog.files.format(sequence=s.name)) for s in r.sequences]
+    return _flightlog_files(r) if uses_priors(r, _sfm_conf(r)) else []
 
 
 def _sfm_run(b: Build, out: Path) -> dict:
@@ -79,7 +81,7 @@ def _sfm_run(b: Build, out: Path) -> dict:
     from .sfm_priors import pose_priors
 
     conf = _sfm_conf(b.recipe)
-    priors = None if (out / "sfm.json").exists() else pose_priors(b.recipe, read_frames_json(b.dir("frames")), conf)
+    priors = pose_priors(b.recipe, read_frames_json(b.dir("frames")), conf)
     main(conf, b.dir("frames"), out, executor=b.executor, checkpoint=b.checkpoint, log_dir=b.logs,
          priors=priors)  # fmt: skip
     s = json.loads((out / "sfm.json").read_text())
@@ -111,7 +113,7 @@ def _georeg_inputs(r: Recipe) -> list[Path]:
     if g.gcp is not None:
         out.append(r.resolve(g.gcp.file))
     if g.flightlog is not None:
-        out += [r.resolve(g.flightlog.files.format(sequence=s.name)) for s in r.sequences]
+        out += _flightlog_files(r)
     return out
 
 
