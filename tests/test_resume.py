@@ -75,7 +75,8 @@ def _database_rows(db: Path) -> dict | None:
     """Rows of the tables the SfM steps fill (None: no database); read-only."""
     if not db.exists():
         return None
-    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    # immutable: no lock or WAL side files, so reading the reference build leaves it untouched
+    con = sqlite3.connect(f"file:{db}?mode=ro&immutable=1", uri=True)
     try:
         return {t: con.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0]
                 for t in ("images", "keypoints", "matches", "two_view_geometries")}  # fmt: skip
