@@ -171,7 +171,8 @@ def test_local_vocab_tree_loop_closure_does_not_download(tmp_path):
         cv2.imwrite(str(d / f"f{i}.png"), base[20 * i:20 * i + 200, 30 * i:30 * i + 250])
     code = f"""
 import pycolmap, pathlib
-from uavid3d.builder.sfm import build_vocab_tree, _match_task, _BASE
+from uavid3d.builder.sfm import build_vocab_tree, _BASE
+from uavid3d.builder.sfm_match import match_task
 db = "{tmp_path}/db.db"
 pycolmap.Database.open(db).close()
 names = sorted(p.name for p in pathlib.Path("{d}").glob("*.png"))
@@ -179,7 +180,7 @@ pycolmap.import_images(db, "{d}", image_names=names)
 pycolmap.extract_features(db, "{d}", image_names=names, device=pycolmap.Device.cpu)
 build_vocab_tree(pathlib.Path(db), pathlib.Path("{tmp_path}/tree.bin"), words=64, seed=0)
 pathlib.Path("{tmp_path}/pairs.txt").write_text("f0.png f1.png\\n")
-n = _match_task(db, "{tmp_path}/pairs.txt", "{tmp_path}/tree.bin", dict(_BASE, retrieval_images=5), "{tmp_path}/log.txt")
+n = match_task(db, "{tmp_path}/pairs.txt", "{tmp_path}/tree.bin", dict(_BASE, retrieval_images=5), "{tmp_path}/log.txt")
 print("verified", n)
 """
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)

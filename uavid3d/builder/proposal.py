@@ -2,8 +2,8 @@
 write one recipe per scene (the paper grouped UAVid's 42 sequences into 12 scenes by hand).
 
 Method: a few keyframes per sequence (evenly spread, downscaled to ``max_size``), SIFT with
-pycolmap, then matching with geometric verification between keyframes of *different*
-sequences: every pair when there are few keyframes, otherwise the ``retrieval`` nearest
+pycolmap, then matching (the sfm stage's exact matcher, :mod:`uavid3d.builder.sfm_match`)
+with geometric verification between keyframes of *different* sequences: every pair when there are few keyframes, otherwise the ``retrieval`` nearest
 neighbours from a vocabulary tree built here from the keyframes themselves (never a
 downloaded one; see :mod:`uavid3d.builder.sfm`). Two sequences are linked when some keyframe
 pair has at least ``min_inliers`` verified matches; scenes are the connected components.
@@ -128,6 +128,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
 
     from .common import native_log
     from .sfm import build_vocab_tree
+    from .sfm_match import match_and_verify, retrieval_pairs
 
     tmp = Path(work) if work else Path(tempfile.mkdtemp(prefix="uavid3d-propose-"))
     try:
@@ -151,20 +152,19 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
             pycolmap.extract_features(str(db), str(img_dir), image_names=names, reader_options=ro,
                                       camera_mode=pycolmap.CameraMode.PER_FOLDER, extraction_options=eo,
                                       device=pycolmap.Device.cpu)  # fmt: skip
+            d = pycolmap.Database.open(str(db))
+            ids = {im.name: im.image_id for im in d.read_all_images()}
+            d.close()
+            pair_ids = [(ids[a], ids[b]) for a, b in pairs]
             if len(pairs) > 5000:  # retrieval instead of all pairs
                 vocab = build_vocab_tree(db, tmp / "vocab.bin", words=1024, seed=0)
-                vtree = _retrieval_pairs(db, vocab, retrieval)
-                pairs = sorted({(a, b) if a < b else (b, a) for a, b in vtree if seq_of[a] != seq_of[b]})
-            (tmp / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
-            mo = pycolmap.FeatureMatchingOptions()
-            mo.num_threads = threads
-            po = pycolmap.ImportedPairingOptions()
-            po.match_list_path = str(tmp / "pairs.txt")
-            vo = pycolmap.TwoViewGeometryOptions()
-            vo.ransac.random_seed = 0
-            vo.min_num_inliers = max(8, min(15, min_inliers))
-            pycolmap.match_image_pairs(str(db), matching_options=mo, pairing_options=po,
-                                       verification_options=vo, device=pycolmap.Device.cpu)  # fmt: skip
+                name_of = {i: n for n, i in ids.items()}
+                pair_ids = [(a, b) for a, b in retrieval_pairs(str(db), str(vocab), num_images=retrieval)
+                            if seq_of[name_of[a]] != seq_of[name_of[b]]]  # fmt: skip
+            # the sfm stage's exact matcher and verification (repeatable), with a looser inlier floor
+            conf = {"num_threads": threads, "seed": 0, "min_num_inliers": max(8, min(15, min_inliers)),
+                    "ransac_max_error": 4.0, "max_ratio": 0.8, "max_distance": 0.7, "cross_check": True}  # fmt: skip
+            match_and_verify(str(db), pair_ids, conf, tmp / "pairs.txt")
         d = pycolmap.Database.open(str(db))
         try:
             id_name = {im.image_id: im.name for im in d.read_all_images()}
@@ -192,29 +192,6 @@ def _verified(tvg) -> bool:
     bad = {pycolmap.TwoViewGeometryConfiguration.UNDEFINED, pycolmap.TwoViewGeometryConfiguration.DEGENERATE,
            getattr(pycolmap.TwoViewGeometryConfiguration, "WATERMARK", None)}  # fmt: skip
     return tvg.config not in bad
-
-
-def _retrieval_pairs(db: Path, vocab: Path, k: int) -> list[tuple[str, str]]:
-    """Nearest neighbours by vocabulary tree, through COLMAP's own vocab-tree matcher on a
-    copy of the database (its pairs are then read back)."""
-    import pycolmap
-
-    tmp_db = db.with_name("retrieval.db")
-    shutil.copyfile(db, tmp_db)
-    vp = pycolmap.VocabTreePairingOptions()
-    vp.vocab_tree_path = str(vocab)
-    vp.num_images = k
-    mo = pycolmap.FeatureMatchingOptions()
-    mo.skip_geometric_verification = True
-    pycolmap.match_vocabtree(str(tmp_db), matching_options=mo, pairing_options=vp, device=pycolmap.Device.cpu)
-    d = pycolmap.Database.open(str(tmp_db))
-    try:
-        id_name = {im.image_id: im.name for im in d.read_all_images()}
-        pair_ids, _ = d.read_all_matches()
-        return [tuple(id_name[i] for i in pycolmap.pair_id_to_image_pair(int(p))) for p in pair_ids]
-    finally:
-        d.close()
-        tmp_db.unlink()
 
 
 def propose(sequences_dir, out_dir, *, template=None, keyframes: int = 6, min_inliers: int = 20,

@@ -149,6 +149,7 @@ class SfmSpec:
     camera_mode: Literal["single", "per_sequence"] | None = None
     retrieval_images: int | None = None
     min_num_inliers: int | None = None
+    matcher: Literal["exact", "colmap"] | None = None
     mapper: Literal["incremental", "global"] | None = None
     mapper_threads: int | None = None
     seed: int | None = None

@@ -6,12 +6,13 @@ Steps (each one a per-scene task on the executor; a resumed build skips finished
    depend on which extraction thread finishes first (that order is what made two runs differ);
    SIFT with ``num_threads`` / ``max_image_size`` / ``max_num_features``.
 2. **match**: sequential pairs *within* each sequence (``overlap``, plus COLMAP's quadratic
-   overlap), written as a pair list and matched with ``match_image_pairs``. Loop closure and the
-   links between the sequences of a scene come from retrieval with a **vocabulary tree built
-   here** from the scene's own descriptors (``pycolmap.VisualIndex``) and
-   ``match_vocabtree``. pycolmap's own loop detection without a local tree tries to download
-   one and aborts the process offline, so the code never asks for it: without
-   ``loop_closure`` there is no retrieval at all.
+   overlap), written as a pair list. Loop closure and the links between the sequences of a
+   scene come from retrieval with a **vocabulary tree built here** from the scene's own
+   descriptors (``pycolmap.VisualIndex``) and COLMAP's vocab-tree pair generator. pycolmap's
+   own loop detection without a local tree tries to download one and aborts the process
+   offline, so the code never asks for it: without ``loop_closure`` there is no retrieval at
+   all. The pairs are matched by ``sfm_match`` (``matcher``: exact SIFT matching with
+   COLMAP's rule, repeatable to the byte, then COLMAP's geometric verification).
 3. **map**: incremental (``incremental_mapping``) or global (``global_mapping``, GLOMAP) as the
    preset says; seeded; the largest model is kept, the others are reported in ``sfm.json``.
    With **pose priors** (the flight log's camera positions, a local Cartesian frame of the
@@ -29,7 +30,7 @@ Outputs: ``model/`` (COLMAP binary, local SfM frame, PINHOLE at the output size;
 ``database.db``, ``images/`` (only when undistorted here; otherwise the frames stage's images
 are the model's), ``sfm.json``. COLMAP's log goes to the build's ``logs/`` folder.
 
-Determinism: SIFT and matching are deterministic per image/pair; RANSAC and the mapper are
+Determinism: SIFT and the exact matcher are deterministic per image/pair; RANSAC and the mapper are
 seeded and the mapper runs on ``mapper_threads`` (1 by default: Ceres with several threads
 was not bitwise repeatable in our runs).
 
@@ -56,6 +57,7 @@ import numpy as np
 
 from ..store import atomic_write_bytes, atomic_write_json
 from .common import BuildError, colmap_reconstruction_stats, native_log
+from .sfm_match import match_task
 from .sfm_priors import prior_bundle_adjustment, write_priors
 from .sfm_undistort import undistort_task
 
@@ -77,6 +79,12 @@ _BASE = {
     "estimate_affine_shape": False,
     "camera_model": "SIMPLE_RADIAL",  # for self-calibration
     "camera_mode": "single",
+    # Matching (sfm_match): "exact" is repeatable to the byte, "colmap" is pycolmap's faiss
+    # matcher (faster on many cores, other matches on every run above 512 features an image).
+    "matcher": "exact",
+    "max_ratio": 0.8,  # COLMAP's SIFT matching rule (its defaults)
+    "max_distance": 0.7,
+    "cross_check": True,
     "min_num_inliers": 15,
     "ransac_max_error": 4.0,
     "seed": 0,
@@ -197,43 +205,6 @@ def _extract_task(db_path: str, image_dir: str, groups: list[dict], conf: dict, 
     if missing:
         raise BuildError(f"{db_path}: no features for {len(missing)} images, e.g. {missing[0]} (see {log})")
     return n
-
-
-def _verification(conf):
-    import pycolmap
-
-    vo = pycolmap.TwoViewGeometryOptions()
-    vo.min_num_inliers = int(conf["min_num_inliers"])
-    vo.ransac.max_error = float(conf["ransac_max_error"])
-    vo.ransac.random_seed = int(conf["seed"])
-    mo = pycolmap.FeatureMatchingOptions()
-    mo.num_threads = int(conf["num_threads"])
-    return mo, vo
-
-
-def _match_task(db_path: str, pairs_path: str, vocab_path: str | None, conf: dict, log: str) -> int:
-    import pycolmap
-
-    mo, vo = _verification(conf)
-    with native_log(log):
-        pycolmap.set_random_seed(int(conf["seed"]))
-        po = pycolmap.ImportedPairingOptions()
-        po.match_list_path = pairs_path
-        pycolmap.match_image_pairs(db_path, matching_options=mo, pairing_options=po,
-                                   verification_options=vo, device=pycolmap.Device.cpu)  # fmt: skip
-        if vocab_path is not None:
-            if not Path(vocab_path).is_file():  # never let COLMAP fall back to a download
-                raise BuildError(f"{vocab_path}: local vocabulary tree missing")
-            vp = pycolmap.VocabTreePairingOptions()
-            vp.vocab_tree_path = vocab_path
-            vp.num_images = int(conf["retrieval_images"])
-            vp.num_threads = int(conf["num_threads"])
-            pycolmap.match_vocabtree(db_path, matching_options=mo, pairing_options=vp,
-                                     verification_options=vo, device=pycolmap.Device.cpu)  # fmt: skip
-    db = pycolmap.Database.open(db_path)
-    n = db.num_verified_image_pairs()
-    db.close()
-    return int(n)
 
 
 def _map_task(db_path: str, image_dir: str, models_dir: str, conf: dict, refine_intrinsics: bool, log: str,
@@ -424,7 +395,7 @@ def _match(executor, work: Path, db: str, names_by_seq: dict, conf: dict, log: s
         with native_log(log):
             build_vocab_tree(Path(db), vocab, words=int(conf["vocab_words"]), seed=int(conf["seed"]))
         vocab = str(vocab)
-    executor.run(_match_task, db, str(work / "pairs.txt"), vocab, conf, log)
+    executor.run(match_task, db, str(work / "pairs.txt"), vocab, conf, log)
 
 
 def _summary(out: Path, conf: dict, names_by_seq: dict, calibrated: bool, distorted) -> dict:
