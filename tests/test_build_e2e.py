@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 import yaml
-from test_build_support import TINY_RECIPE, generate_world
+from test_build_support import TINY_RECIPE
 
 from uavid3d.builder.inputs import check_inputs
 from uavid3d.builder.pipeline import run_build

@@ -395,7 +395,7 @@ def test_a_subset_of_sequences_is_the_full_worlds_sequences(tmp_path, tiny):
     assert any(k.startswith(gt_b) for k in part) and any(k.startswith("lidar/") for k in part)
     # the GCP list: exactly the full list's lines of seq3's images
     lines = (tiny / "gcp_list.txt").read_text().splitlines()
-    assert (sub / "gcp_list.txt").read_text().splitlines() == [lines[0]] + [l for l in lines[1:] if " seq3/" in l]
+    assert (sub / "gcp_list.txt").read_text().splitlines() == [lines[0]] + [ln for ln in lines[1:] if " seq3/" in ln]
     assert json.loads((sub / "world.json").read_text())["rendered_sequences"] == ["seq3"]
     with pytest.raises(InputError, match="seq9"):
         generate("tiny", tmp_path / "x", seed=SEED, progress=False, sequences=["seq9"])

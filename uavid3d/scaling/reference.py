@@ -11,7 +11,15 @@ import numpy as np
 
 from ..align import DegenerateFitError, lsq_pairs, median_scale
 from ..errors import InputError
-from .base import Frame, Method, ScaleResult, aligned_to_depth, frame_disparity, frame_valid_gt, register_method
+from .base import (
+    Frame,
+    Method,
+    ScaleResult,
+    aligned_to_depth,
+    frame_disparity,
+    frame_valid_gt,
+    register_method,
+)
 
 
 def _gt(frame: Frame, shape, name):
