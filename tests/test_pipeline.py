@@ -66,6 +66,23 @@ def test_second_run_skips_everything(tiny_recipe, tiny_reference, tmp_path):
     assert differing(manifest(wd), tiny_reference[1]) == []
 
 
+def test_reading_the_sfm_database_keeps_the_build_cached(tiny_recipe, tiny_reference, tmp_path):
+    """Opening a build's COLMAP database with SQLite (read-only) leaves -wal/-shm files beside
+    it; that is no reason to rebuild SfM."""
+    import sqlite3
+
+    wd = tmp_path / "w"
+    shutil.copytree(tiny_reference[0], wd)
+    db = wd / "build" / "tiny-a" / "sfm" / "database.db"
+    con = sqlite3.connect(f"file:{db}?mode=ro", uri=True)
+    assert con.execute("SELECT COUNT(*) FROM images").fetchone()[0] == 8
+    con.close()
+    assert db.with_name("database.db-wal").exists() and db.with_name("database.db-shm").exists()
+    res = run_build(tiny_recipe, wd)
+    assert {s["status"] for s in res.stages.values()} == {"cached"}
+    assert differing(manifest(wd), tiny_reference[1]) == []
+
+
 def test_corrupt_stage_output_is_detected_and_rebuilt(tiny_recipe, tiny_reference, tmp_path):
     wd = tmp_path / "w"
     shutil.copytree(tiny_reference[0], wd)

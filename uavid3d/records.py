@@ -36,13 +36,15 @@ def digest(obj) -> str:
 
 def output_files(d: Path, volatile: tuple[str, ...] = ()) -> dict[str, str]:
     """sha256 of every file under ``d``; hidden names (temp files, step markers) excluded,
-    ``volatile`` ones only marked present."""
+    ``volatile`` ones only marked present and their SQLite side files (``-wal``, ``-shm``,
+    ``-journal``: what any reader of the database leaves beside it) not listed."""
     out = {}
     if not d.is_dir():
         return out
+    sidecars = {f"{v}{s}" for v in volatile for s in ("-wal", "-shm", "-journal")}
     for p in sorted(d.rglob("*")):
         rel = p.relative_to(d)
-        if any(part.startswith(".") for part in rel.parts) or not p.is_file():
+        if any(part.startswith(".") for part in rel.parts) or not p.is_file() or rel.as_posix() in sidecars:
             continue
         out[rel.as_posix()] = "present" if rel.as_posix() in volatile else sha256_file(p)
     return out
