@@ -40,7 +40,7 @@ from .common import BuildError, native_log
 __all__ = ["MATCHERS", "match_task", "retrieval_pairs", "sift_matches", "match_and_verify", "verification_options"]
 
 _SIFT_NORM_SQ = 512.0**2  # COLMAP's SIFT descriptors are scaled to L2 norm 512 before uint8
-_ROWS = 1024  # rows of the product matrix held at a time (20 MB for an image of 5000 features)
+_ROWS = 256  # rows of the product matrix held at a time (5 MB for an image of 5000 features)
 
 
 def verification_options(conf: dict):
@@ -56,60 +56,78 @@ def verification_options(conf: dict):
     return mo, vo
 
 
+def _column_top2(dot: np.ndarray, spare: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Largest and second-largest value of every column of ``dot`` (a power of two of rows;
+    overwritten), by a pairwise tree over the rows: numpy's argmax down a column was half the
+    cost of a pair, and no column index is needed (see :func:`sift_matches`). ``spare``: a
+    buffer of half its rows."""
+    hi, lo, m = dot, None, len(dot)
+    while m > 1:
+        h = m // 2
+        top, bottom = hi[:h], hi[h:m]
+        new = np.minimum(top, bottom, out=spare[:h] if lo is None else None)
+        if lo is not None:
+            np.maximum(new, lo[:h], out=new)
+            np.maximum(new, lo[h:m], out=new)
+        np.maximum(top, bottom, out=top)
+        lo, m = new, h
+    return hi[0], (lo[0] if lo is not None else np.full(dot.shape[1], -1.0, np.float32))
+
+
 def _top2(d1: np.ndarray, d2: np.ndarray):
-    """Largest and second-largest descriptor dot product (and the largest one's index) of
-    every row of ``d1`` against the rows of ``d2`` and of every row of ``d2`` against ``d1``,
-    from one pass over the product matrix in blocks of rows. Second-largest is over the
-    multiset, so a tie with the largest is its own second."""
+    """Over the dot products of the rows of ``d1`` with those of ``d2``: per row of ``d1`` the
+    largest one's index, the largest and the second-largest; per row of ``d2`` the largest and
+    the second-largest. Second-largest is over the multiset (a tie with the largest is its own
+    second); -1 where there is none. One pass over the product, in blocks of rows."""
+    n1, n2 = len(d1), len(d2)
     d2t = np.ascontiguousarray(d2.T)
-    rows = (np.empty(len(d1), np.int64), np.empty(len(d1), np.float32), np.empty(len(d1), np.float32))
-    cols = [np.zeros(len(d2), np.int64), np.full(len(d2), -1.0, np.float32), np.full(len(d2), -1.0, np.float32)]
-    every = np.arange(len(d2))
-    for s in range(0, len(d1), _ROWS):
-        dot = d1[s:s + _ROWS] @ d2t
-        # columns: the block's best two, merged into the best two so far
-        i = np.argmax(dot, axis=0)
-        v = dot[i, every]
-        dot[i, every] = -1.0
-        second = dot.max(axis=0)
-        dot[i, every] = v
-        cols[2] = np.maximum(np.maximum(np.minimum(cols[1], v), cols[2]), second)
-        better = v > cols[1]
-        cols[0] = np.where(better, i + s, cols[0])
-        cols[1] = np.where(better, v, cols[1])
-        # rows: complete within the block
-        j = np.argmax(dot, axis=1)
-        r = np.arange(len(j))
-        rows[0][s:s + _ROWS] = j
-        rows[1][s:s + _ROWS] = dot[r, j]
-        dot[r, j] = -1.0
-        rows[2][s:s + _ROWS] = dot.max(axis=1)
-    return rows, tuple(cols)
+    rows = (np.empty(n1, np.int64), np.empty(n1, np.float32), np.empty(n1, np.float32))
+    col, col2 = np.full(n2, -1.0, np.float32), np.full(n2, -1.0, np.float32)
+    size = 1 << (min(_ROWS, n1) - 1).bit_length()
+    buf, spare = np.empty((size, n2), np.float32), np.empty((max(1, size // 2), n2), np.float32)
+    for s in range(0, n1, _ROWS):
+        r = min(_ROWS, n1 - s)
+        dot = buf[:1 << (r - 1).bit_length()]  # padded to a power of two with -1 rows
+        np.matmul(d1[s:s + r], d2t, out=dot[:r])
+        dot[r:] = -1.0
+        j, k = np.argmax(dot[:r], axis=1), np.arange(r)
+        best = dot[k, j]
+        rows[0][s:s + r], rows[1][s:s + r] = j, best
+        dot[k, j] = -1.0
+        rows[2][s:s + r] = dot[:r].max(axis=1)
+        dot[k, j] = best
+        b1, b2 = _column_top2(dot, spare)
+        col2 = np.maximum(np.maximum(np.minimum(col, b1), col2), b2)  # merge two top-2s
+        col = np.maximum(col, b1)
+    return rows, (col, col2)
 
 
-def _one_way(best, dot_best, dot_second, max_ratio: float, max_distance: float) -> np.ndarray:
+def _passes(dot_best, dot_second, max_ratio: float, max_distance: float) -> np.ndarray:
     # angles between the descriptors (COLMAP: acos of the dot product over 512^2), in float64
     angle = np.arccos(np.minimum(dot_best.astype(np.float64) / _SIFT_NORM_SQ, 1.0))
     angle2 = np.arccos(np.minimum(np.maximum(dot_second.astype(np.float64), 0.0) / _SIFT_NORM_SQ, 1.0))
-    ok = (angle <= max_distance) & (angle < max_ratio * angle2)
-    return np.where(ok, best, -1)
+    return (angle <= max_distance) & (angle < max_ratio * angle2)
 
 
 def sift_matches(desc1: np.ndarray, desc2: np.ndarray, *, max_ratio: float = 0.8, max_distance: float = 0.7,
                  cross_check: bool = True) -> np.ndarray:  # fmt: skip
-    """COLMAP's SIFT matching rule on exact distances (module docstring): ``[m, 2]`` uint32
-    indices into ``desc1`` and ``desc2`` (uint8, ``[n, 128]``), ordered by the first."""
+    """COLMAP's SIFT matching rule on exact dot products (module docstring): ``[m, 2]``
+    uint32 indices into ``desc1`` and ``desc2`` (uint8, ``[n, 128]``), ordered by the first.
+
+    The cross-check needs no index of the reverse direction: descriptor j of ``desc2``
+    matches back to i exactly when its largest dot product is the one with i and passes the
+    test, because a passing largest value is unique (a tie fails the ratio test)."""
     if len(desc1) == 0 or len(desc2) == 0:
         return np.zeros((0, 2), np.uint32)
     if desc1.dtype != np.uint8 or desc2.dtype != np.uint8:
-        raise ValueError("sift_matches needs uint8 descriptors (exact distances rely on it)")
-    rows, cols = _top2(desc1.astype(np.float32), desc2.astype(np.float32))
-    m12 = _one_way(*rows, max_ratio, max_distance)
-    i1 = np.flatnonzero(m12 >= 0)
+        raise ValueError("sift_matches needs uint8 descriptors (exact dot products rely on it)")
+    (j, best, second), (col, col2) = _top2(desc1.astype(np.float32), desc2.astype(np.float32))
+    i1 = np.flatnonzero(_passes(best, second, max_ratio, max_distance))
+    j1 = j[i1]
     if cross_check:
-        m21 = _one_way(*cols, max_ratio, max_distance)
-        i1 = i1[m21[m12[i1]] == i1]
-    return np.stack([i1, m12[i1]], axis=1).astype(np.uint32)
+        back = (col[j1] == best[i1]) & _passes(col[j1], col2[j1], max_ratio, max_distance)
+        i1, j1 = i1[back], j1[back]
+    return np.stack([i1, j1], axis=1).astype(np.uint32)
 
 
 def retrieval_pairs(db_path: str, vocab_path: str, *, num_images: int) -> list[tuple[int, int]]:
