@@ -84,3 +84,18 @@ def test_compare_rows_sees_a_changed_value_and_ignores_only_the_time():
     assert compare_rows(a, b, ["fixed"]) == (True, 1)
     assert compare_rows(a, [{**b[0], "abs_rel": "0.10001"}], ["fixed"]) == (False, 1)
     assert compare_rows(a, b, ["fixed", "camera-height"])[0] is False
+
+
+def test_matching_benchmark_times_both_matchers_on_the_same_pairs():
+    """`uavid3d perf matching` at a small size: every pair matched by both, the exact one the
+    same in every run, and the ratio the ratio of the figures."""
+    from uavid3d.perf.matching import bench_matching
+
+    fig = bench_matching(2, n_images=3, size=(192, 256), max_features=2048)
+    assert fig["pairs"] == 3 and fig["runs"] == 2 and len(fig["features_per_image"]) == 3
+    assert min(fig["features_per_image"]) > 300  # real SIFT work, not empty images
+    assert fig["exact_pairs_differing_between_runs"] == 0
+    assert fig["exact_matches"] > 100 and fig["pycolmap_matches"] > 100
+    # the same rule: the approximate index finds about as many (never an order more)
+    assert 0.8 < fig["pycolmap_matches"] / fig["exact_matches"] < 1.2
+    assert _ratio_ok(fig, "pycolmap_cpu_ms_per_pair", "exact_cpu_ms_per_pair", 0.1)

@@ -21,7 +21,7 @@ _BENCHMARKS: dict[str, Callable[..., dict]] = {}
 # Modules whose import registers the benchmarks, in the order `perf` runs and prints them.
 PROVIDERS: list[str] = ["uavid3d.perf.projector", "uavid3d.perf.scaling", "uavid3d.perf.loader",
                         "uavid3d.perf.models", "uavid3d.perf.video", "uavid3d.perf.mvs",
-                        "uavid3d.perf.evaluation"]
+                        "uavid3d.perf.evaluation", "uavid3d.perf.matching"]
 
 
 def benchmark(name: str):
