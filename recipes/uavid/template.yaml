@@ -42,6 +42,9 @@ sfm:
   camera_mode: per_sequence        # zoom and focus may differ between flights
   # pose_priors: auto (default): with a georef.flightlog below, its GPS positions hold the
   # mapping (3 m sigma; docs/conventions.md, "Geometry QA"); none: map without them.
+  # matcher: exact (default): SIFT matches the same on every run, so a rebuild or a resumed
+  # build is byte-identical; colmap: pycolmap's faiss matcher, approximate and not repeatable
+  # on images of 512+ features (docs/conventions.md, "Reproducible bytes").
 georef:
   preset: gcp-icp
   # The paper picked point correspondences by hand; write them as an OpenDroneMap GCP file

@@ -6,7 +6,8 @@ synthetic world included), so that no builder, method, benchmark or loader modul
   :mod:`uavid3d.perf.video` -- the ``uavid3d perf`` benchmarks (projector, tandepth,
   tandepth-flat-urban, loader, video: the frames stage on a 4K clip);
   :mod:`uavid3d.perf.mvs` (dense: the CPU plane sweep per frame; fusion),
-  :mod:`uavid3d.perf.evaluation` (the demo's evaluation phase, now vs when issue 17 was filed).
+  :mod:`uavid3d.perf.evaluation` (the demo's evaluation phase, now vs when issue 17 was filed),
+  :mod:`uavid3d.perf.matching` (SfM's exact SIFT matcher vs pycolmap's).
 * :mod:`uavid3d.perf.mvs_check` -- dense-stage figures on a synthetic preset
   (``uavid3d check mvs``); :mod:`uavid3d.perf.compare` -- a built scene vs its ground truth
   (``uavid3d check build``).
