@@ -133,6 +133,43 @@ def _strict(recipe):
     return r
 
 
+def test_gate_refuses_a_sequence_sfm_lost(tiny_reference, tiny_recipe, tmp_path):
+    """Frames SfM did not register are not published. tiny-a's SfM loses its orbit seq1
+    entirely (the residuals do not even see it): with the default bound the gate names it with
+    its counts and nothing else; seq2 with one frame of four taken out of the model passes."""
+    import pycolmap
+
+    from uavid3d.builder.frames import read_frames_json
+    from uavid3d.builder.georeg_qa import gate
+
+    ref = tiny_reference[0] / "build" / "tiny-a"
+    seq_of = {f["image"].split("/", 1)[1]: f["sequence"] for f in read_frames_json(ref / "frames")["frames"]}
+    assert sorted(seq_of.values()).count("seq2") == 4
+    # The tiny recipe turns the bound off (its seq1 never registers); here it is the default's.
+    recipe = dataclasses.replace(tiny_recipe, georef=dataclasses.replace(
+        tiny_recipe.georef, qa=dataclasses.replace(tiny_recipe.georef.qa, min_registered_fraction=None)))
+    for drop in (0, 1):
+        root, sfm = tmp_path / f"r{drop}", tmp_path / f"sfm{drop}"
+        root.mkdir()
+        (root / "frames").symlink_to(ref / "frames")
+        shutil.copytree(ref / "sfm", sfm)
+        rec = pycolmap.Reconstruction(str(sfm / "model"))
+        for i in sorted(i for i in rec.reg_image_ids() if seq_of[rec.images[i].name] == "seq2")[:drop]:
+            rec.deregister_frame(rec.images[i].frame_id)
+        rec.write_binary(str(sfm / "model"))
+        qa = _georeg(recipe, root, sfm)["qa"]
+        assert qa["thresholds"]["min_registered_fraction"] == 0.5
+        assert qa["failures"]["seq1"] == ["0 of 4 frames registered (< 50 %)"] and not qa["passed"]
+        s = qa["sequences"]["seq2"]
+        assert (s["frames_registered"], s["frames_total"]) == (4 - drop, 4)
+        assert not any("registered" in ln for ln in qa["failures"].get("seq2", [])), qa["failures"]
+    # Under half but not none: the line, and the residual checks still run.
+    fig = {"frames": 1, "frames_registered": 1, "frames_total": 4, "lidar_offset_max_m": 0.9, "gcps": 0}
+    assert gate({"s": fig}, {}) == {"s": ["1 of 4 frames registered (< 50 %)",
+                                          "SfM->LiDAR offset up to 0.900 m > 0.3 m"]}  # fmt: skip
+    assert gate({"s": {**fig, "frames_registered": 2}}, {})["s"] == ["SfM->LiDAR offset up to 0.900 m > 0.3 m"]
+
+
 def test_gate_refuses_keeps_the_work_and_accept_qa_publishes_marked(tiny_reference, tiny_recipe, tmp_path):
     """Bounds no geometry meets: the build stops after georeg (nothing published, the georeg
     output kept); --accept-qa publishes with scene.json saying so, and the loader warns."""
@@ -149,7 +186,7 @@ def test_gate_refuses_keeps_the_work_and_accept_qa_publishes_marked(tiny_referen
     with pytest.raises(QaRefused) as e:
         run_build(recipe, work)
     geo = json.loads((work / "build" / "tiny-a" / "georeg" / "georeg.json").read_text())  # kept
-    seqs = sorted(geo["qa"]["sequences"])  # every registered sequence fails these bounds
+    seqs = sorted(k for k, v in geo["qa"]["sequences"].items() if v["frames"])  # every registered one fails
     assert seqs and [ln.split(":")[0] for ln in e.value.lines] == seqs
     assert all("SfM->LiDAR offset" in ln for ln in e.value.lines)
     assert not (work / "dataset" / "tiny-a").exists()

@@ -386,6 +386,8 @@ class _Run:
         if ba["ran"]:
             self.say(f"GCP bundle adjustment: {ba['gcps']} GCPs, cameras moved {ba['camera_shift_median_m']:.3f} m (median)")
         per_seq, frames = georeg_qa.residuals(self.rec, q)
+        for seq, r in georeg_qa.registration(self.rec, q).items():
+            per_seq.setdefault(seq, {"frames": 0}).update(r)
         failures = {k: v for k, v in georeg_qa.gate(per_seq, limits).items() if v}
         self.report["qa"] = {"thresholds": limits, "sequences": per_seq, "repairs": actions, "bundle_adjustment": ba,
                              "passed": not failures, "failures": failures}  # fmt: skip

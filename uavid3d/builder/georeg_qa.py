@@ -43,14 +43,15 @@ import numpy as np
 
 from .icp import apply_sim3, robust_refine, sim3_from_matrix, sim3_to_matrix
 
-__all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "gate", "split_and_realign", "frame_quality",
-           "camera_sigma"]
+__all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "registration", "gate", "split_and_realign",
+           "frame_quality", "camera_sigma"]
 
 # Bounds of a publishable geometry (recipe: georef.qa). The flight-log bound is loose on
 # purpose: GPS is metres off frame to frame (white noise plus a wandering bias), while a
 # wrongly merged sequence is off by tens of metres.
 QA_DEFAULTS = {"lidar_offset_m": 0.3, "gcp_rmse_m": 0.2, "flightlog_max_m": 5.0, "min_gcps": 3,
-               "camera_sigma_m": None}  # None: reported, not gated
+               "camera_sigma_m": None,  # None: reported, not gated
+               "min_registered_fraction": 0.5}
 
 
 @dataclass
@@ -214,13 +215,32 @@ def qa_limits(spec) -> dict:
     return {**QA_DEFAULTS, **{k: v for k, v in given.items() if v is not None}}
 
 
+def registration(rec, q: QaInputs) -> dict[str, dict]:
+    """Registered and sampled frames of every sequence of the scene, a sequence SfM lost
+    entirely included (the residuals only see the registered ones)."""
+    reg = {rec.images[i].name for i in rec.reg_image_ids()}
+    out: dict[str, dict] = {}
+    for name, seq in sorted(q.sequence_of.items()):
+        r = out.setdefault(seq, {"frames_registered": 0, "frames_total": 0})
+        r["frames_total"] += 1
+        r["frames_registered"] += name in reg
+    return out
+
+
 def gate(per_seq: dict, thresholds) -> dict[str, list[str]]:
     """The failed bounds of each sequence (empty: publishable); ``thresholds`` as
-    :func:`qa_limits` takes them."""
+    :func:`qa_limits` takes them. Registration is checked where ``per_seq`` has
+    :func:`registration`'s figures."""
     t = qa_limits(thresholds)
     out = {}
     for seq, s in per_seq.items():
         bad = []
+        if s.get("frames_total") and s["frames_registered"] < t["min_registered_fraction"] * s["frames_total"]:
+            bad.append(f"{s['frames_registered']} of {s['frames_total']} frames registered "
+                       f"(< {100 * t['min_registered_fraction']:.0f} %)")  # fmt: skip
+        if not s.get("frames"):  # nothing registered: no residuals to check
+            out[seq] = bad
+            continue
         if s.get("lidar_offset_max_m") is None or s["lidar_offset_max_m"] > t["lidar_offset_m"]:
             bad.append(f"SfM->LiDAR offset up to {_fmt(s.get('lidar_offset_max_m'))} m > {t['lidar_offset_m']} m")
         if s.get("gcp_rmse_m") is not None and s["gcps"] >= t["min_gcps"] and s["gcp_rmse_m"] > t["gcp_rmse_m"]:

@@ -174,7 +174,7 @@ def _plan_frames(frames_info: dict, rec, geo: dict, img_root: Path, sparse_dir: 
 def geometry_qa_entry(qa: dict) -> dict:
     """``scene.json``'s ``geometry_qa``: the gate's verdict, bounds and figures per sequence. A
     published scene that failed was published with ``--accept-qa`` (``accepted``)."""
-    keep = ("frames", "lidar_offset_max_m", "lidar_abs_median_m", "gcps", "gcp_rmse_m", "flightlog_max_dxy_m",
+    keep = ("frames", "frames_total", "lidar_offset_max_m", "lidar_abs_median_m", "gcps", "gcp_rmse_m", "flightlog_max_dxy_m",
             "flightlog_max_dz_m")  # fmt: skip
     return {"passed": bool(qa["passed"]), "accepted_despite_failure": not qa["passed"],
             "failures": qa.get("failures") or {}, "thresholds": qa["thresholds"],

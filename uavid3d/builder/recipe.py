@@ -194,6 +194,7 @@ class GeoQaSpec:
     flightlog_max_m: float | None = None  # any frame, horizontal or vertical (bias removed)
     min_gcps: int | None = None  # fewer GCPs: no GCP bound and no GCP bundle adjustment
     camera_sigma_m: float | None = None  # any frame: GCP-limited camera-centre sigma (default: not gated)
+    min_registered_fraction: float | None = None  # per sequence: registered / sampled frames
 
 
 @dataclass
