@@ -110,10 +110,12 @@ def test_srt_georeferences_the_build_as_well_as_the_csv(srt_flight, tmp_path):
     # The final camera centres. Without GCPs the horizontal position rests on the GPS (0.8 m
     # noise plus a random walk) and on a LiDAR fit of ~100 SfM points over flat ground, which
     # the flight-log positions hold at 3 m (refine_sigma_flightlog_m): the two builds, whose
-    # inputs differ only by the SRT's rounding, settle up to ~1 m apart, both within ~2 m of the
-    # truth (1.64 / 1.87 m; 3.6 / 3.9 m with a point-to-point ICP after the GPS start, 13.5 /
-    # 7.8 m before the anchored refinement, whose LiDAR-only version stepped along directions
-    # flat ground does not measure).
+    # inputs differ only by the SRT's rounding, settle up to ~2 m apart, both within ~2 m of the
+    # truth (medians 1.90 / 1.67 m, 2.10 m apart at most, since SfM takes its retrieval pairs
+    # from the one-thread generator of the exact matcher; 1.64 / 1.87 m and ~1 m apart before;
+    # 3.6 / 3.9 m with a point-to-point ICP after the GPS start, 13.5 / 7.8 m before the
+    # anchored refinement, whose LiDAR-only version stepped along directions flat ground does
+    # not measure).
     gt = _gt_centres(srt_flight / "gt" / "tiny-a")
     c_csv, c_srt = _centres(tmp_path / "csv"), _centres(tmp_path / "srt")
     assert sorted(c_csv) == sorted(c_srt) and len(c_csv) >= 8
@@ -122,8 +124,8 @@ def test_srt_georeferences_the_build_as_well_as_the_csv(srt_flight, tmp_path):
     e_srt = np.median([np.linalg.norm(c_srt[k] - gt[k]) for k in c_srt])
     print(f"camera centres vs truth: median {e_csv:.2f} m (CSV), {e_srt:.2f} m (SRT); "
           f"SRT vs CSV: max {max(between):.2f} m")
-    assert max(between) < 2.0
-    assert e_csv < 3.0 and e_srt < 3.0  # 1.64 / 1.87 m measured (no ICP after a GPS start)
+    assert max(between) < 2.5  # GPS-only georeferencing: metres of noise, not a parity of bits
+    assert e_csv < 3.0 and e_srt < 3.0  # 1.90 / 1.67 m measured (no ICP after a GPS start)
     for g in (g_csv, g_srt):
         assert "rejected" not in g["icp"]["levels"][-1]  # the refinement improved its cost
         assert g["residuals"]["sfm_to_lidar_stable"]["median_m"] < 2.5
