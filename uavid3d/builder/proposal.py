@@ -127,7 +127,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
     import pycolmap
 
     from .common import native_log
-    from .sfm import build_vocab_tree
+    from .sfm import _BASE, build_vocab_tree
     from .sfm_match import match_and_verify, retrieval_pairs
 
     tmp = Path(work) if work else Path(tempfile.mkdtemp(prefix="uavid3d-propose-"))
@@ -162,8 +162,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
                 pair_ids = [(a, b) for a, b in retrieval_pairs(str(db), str(vocab), num_images=retrieval)
                             if seq_of[name_of[a]] != seq_of[name_of[b]]]  # fmt: skip
             # the sfm stage's exact matcher and verification (repeatable), with a looser inlier floor
-            conf = {"num_threads": threads, "seed": 0, "min_num_inliers": max(8, min(15, min_inliers)),
-                    "ransac_max_error": 4.0, "max_ratio": 0.8, "max_distance": 0.7, "cross_check": True}  # fmt: skip
+            conf = dict(_BASE, num_threads=threads, seed=0, min_num_inliers=max(8, min(15, min_inliers)))
             match_and_verify(str(db), pair_ids, conf, tmp / "pairs.txt")
         d = pycolmap.Database.open(str(db))
         try:

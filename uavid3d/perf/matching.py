@@ -99,13 +99,15 @@ def bench_matching(repeat: int, n_images: int = 6, size=(384, 768), max_features
     ``repeat`` runs each (alternating), and the pairs whose matches differed between runs."""
     import time
 
+    import pycolmap
+
     tmp = Path(tempfile.mkdtemp(prefix="uavid3d-perf-match-"))
     try:
         db, names = sift_database(tmp / "images", n_images, size, max_features)
         pairs = [(a, b) for k, a in enumerate(names) for b in names[k + 1:]]
         (tmp / "pairs.txt").write_text("".join(f"{a} {b}\n" for a, b in pairs))
         runs, times = {"exact": [], "pycolmap": []}, {"exact": [], "pycolmap": []}
-        steps = {"exact": lambda d: _exact_step(d), "pycolmap": lambda d: _pycolmap_step(d, tmp / "pairs.txt", tmp / "log")}
+        steps = {"exact": _exact_step, "pycolmap": lambda d: _pycolmap_step(d, tmp / "pairs.txt", tmp / "log")}
         for r in range(max(2, repeat)):  # two runs at least: the repeatability figure needs them
             for name, step in steps.items():
                 run_db = tmp / f"{name}{r}.db"
@@ -114,7 +116,7 @@ def bench_matching(repeat: int, n_images: int = 6, size=(384, 768), max_features
                 step(str(run_db))
                 times[name].append(time.process_time() - t0)
                 runs[name].append(_raw_matches(run_db))
-        con = __import__("pycolmap").Database.open(str(db))
+        con = pycolmap.Database.open(str(db))
         features = [int(con.num_keypoints_for_image(im.image_id)) for im in con.read_all_images()]
         con.close()
     finally:
