@@ -3,7 +3,8 @@ write one recipe per scene (the paper grouped UAVid's 42 sequences into 12 scene
 
 Method: a few keyframes per sequence (evenly spread, downscaled to ``max_size``), SIFT with
 pycolmap, then matching (the sfm stage's exact matcher, :mod:`uavid3d.builder.sfm_match`)
-with geometric verification between keyframes of *different* sequences: every pair when there are few keyframes, otherwise the ``retrieval`` nearest
+with geometric verification between keyframes of *different* sequences: every pair when there
+are few keyframes, otherwise the ``retrieval`` nearest
 neighbours from a vocabulary tree built here from the keyframes themselves (never a
 downloaded one; see :mod:`uavid3d.builder.sfm`). Two sequences are linked when some keyframe
 pair has at least ``min_inliers`` verified matches; scenes are the connected components.
@@ -128,7 +129,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
 
     from .common import native_log
     from .sfm import _BASE, build_vocab_tree
-    from .sfm_match import match_and_verify, retrieval_pairs
+    from .sfm_match import image_ids, match_and_verify, retrieval_pairs
 
     tmp = Path(work) if work else Path(tempfile.mkdtemp(prefix="uavid3d-propose-"))
     try:
@@ -152,9 +153,7 @@ def link_sequences(seqs: dict[str, Path], *, keyframes: int = 6, max_size: int =
             pycolmap.extract_features(str(db), str(img_dir), image_names=names, reader_options=ro,
                                       camera_mode=pycolmap.CameraMode.PER_FOLDER, extraction_options=eo,
                                       device=pycolmap.Device.cpu)  # fmt: skip
-            d = pycolmap.Database.open(str(db))
-            ids = {im.name: im.image_id for im in d.read_all_images()}
-            d.close()
+            ids = image_ids(db)
             pair_ids = [(ids[a], ids[b]) for a, b in pairs]
             if len(pairs) > 5000:  # retrieval instead of all pairs
                 vocab = build_vocab_tree(db, tmp / "vocab.bin", words=1024, seed=0)

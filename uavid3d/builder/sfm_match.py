@@ -37,7 +37,8 @@ import numpy as np
 
 from .common import BuildError, native_log
 
-__all__ = ["MATCHERS", "match_task", "retrieval_pairs", "sift_matches", "match_and_verify", "verification_options"]
+__all__ = ["MATCHERS", "match_task", "retrieval_pairs", "sift_matches", "image_ids", "write_matches",
+           "match_and_verify", "verification_options"]
 
 _SIFT_NORM_SQ = 512.0**2  # COLMAP's SIFT descriptors are scaled to L2 norm 512 before uint8
 _ROWS = 256  # rows of the product matrix held at a time (5 MB for an image of 5000 features)
@@ -170,17 +171,26 @@ class _Descriptors:
         return self.cache[image_id]
 
 
-def match_and_verify(db_path: str, pairs: list[tuple[int, int]], conf: dict, pairs_file: Path) -> None:
-    """Exact matches of every image-id pair written into the database, then COLMAP's
-    geometric verification of them (``pairs_file``: the list it reads, written here)."""
+def image_ids(db_path) -> dict[str, int]:
+    """Image name -> id of a COLMAP database."""
+    import pycolmap
+
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        return {im.name: im.image_id for im in db.read_all_images()}
+    finally:
+        db.close()
+
+
+def write_matches(db_path, pairs: list[tuple[int, int]], conf: dict) -> list[tuple[int, int]]:
+    """Exact raw matches of every image-id pair written into the database (each pair once,
+    smaller id first); returns those pairs in the order written."""
     import pycolmap
     from threadpoolctl import threadpool_limits
 
-    _, vo = verification_options(conf)
     pairs = sorted({(min(a, b), max(a, b)) for a, b in pairs if a != b})
     db = pycolmap.Database.open(str(db_path))
     try:
-        names = {im.image_id: im.name for im in db.read_all_images()}
         desc = _Descriptors(db)
         threads = max(1, int(conf["num_threads"]))
         rule = {k: conf[k] for k in ("max_ratio", "max_distance", "cross_check")}
@@ -195,24 +205,25 @@ def match_and_verify(db_path: str, pairs: list[tuple[int, int]], conf: dict, pai
                     db.write_matches(a, b, job.result())
     finally:
         db.close()
+    return pairs
+
+
+def match_and_verify(db_path: str, pairs: list[tuple[int, int]], conf: dict, pairs_file: Path) -> None:
+    """:func:`write_matches`, then COLMAP's geometric verification of those pairs
+    (``pairs_file``: the list it reads, written here)."""
+    import pycolmap
+
+    _, vo = verification_options(conf)
+    pairs = write_matches(db_path, pairs, conf)
+    names = {i: n for n, i in image_ids(db_path).items()}
     pairs_file.write_text("".join(f"{names[a]} {names[b]}\n" for a, b in pairs))
     pycolmap.verify_matches(str(db_path), str(pairs_file), vo)
 
 
 def _names_to_ids(db_path: str, pairs_path: str) -> list[tuple[int, int]]:
-    import pycolmap
-
-    db = pycolmap.Database.open(str(db_path))
-    try:
-        ids = {im.name: im.image_id for im in db.read_all_images()}
-    finally:
-        db.close()
-    out = []
-    for line in Path(pairs_path).read_text().splitlines():
-        if line.strip():
-            a, b = line.split()
-            out.append((ids[a], ids[b]))
-    return out
+    ids = image_ids(db_path)
+    return [(ids[a], ids[b]) for a, b in (line.split() for line in Path(pairs_path).read_text().splitlines()
+                                          if line.strip())]  # fmt: skip
 
 
 def _exact(db_path: str, pairs_path: str, vocab_path: str | None, conf: dict) -> None:

@@ -78,20 +78,13 @@ def _pycolmap_step(db: str, pairs_file: Path, log: Path) -> None:
 
 
 def _exact_step(db: str) -> None:
-    """The exact matcher's raw matches of every pair of the database's images, written into it."""
-    import pycolmap
+    """The exact matcher's raw matches of every pair of the database's images (the sfm
+    stage's own code, one thread), written into it."""
+    from ..builder.sfm import _BASE
+    from ..builder.sfm_match import image_ids, write_matches
 
-    from ..builder.sfm_match import sift_matches
-
-    con = pycolmap.Database.open(db)
-    try:
-        ids = sorted(im.image_id for im in con.read_all_images())
-        desc = {i: np.asarray(con.read_descriptors(i).data) for i in ids}
-        for k, a in enumerate(ids):
-            for b in ids[k + 1:]:
-                con.write_matches(a, b, sift_matches(desc[a], desc[b]))
-    finally:
-        con.close()
+    ids = sorted(image_ids(db).values())
+    write_matches(db, [(a, b) for k, a in enumerate(ids) for b in ids[k + 1:]], dict(_BASE, num_threads=1))
 
 
 def bench_matching(repeat: int, n_images: int = 6, size=(384, 768), max_features: int = 8192) -> dict:
