@@ -44,7 +44,7 @@ import numpy as np
 from .icp import apply_sim3, robust_refine, sim3_from_matrix, sim3_to_matrix
 
 __all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "registration", "gate", "split_and_realign",
-           "frame_quality", "camera_sigma"]
+           "frame_quality", "camera_sigma", "gcp_views", "gcp_jacobian"]
 
 # Bounds of a publishable geometry (recipe: georef.qa). The flight-log bound is loose on
 # purpose: GPS is metres off frame to frame (white noise plus a wandering bias), while a
@@ -132,38 +132,56 @@ def residuals(rec, q: QaInputs) -> tuple[dict, dict]:
 MIN_POINTS = 30  # SfM points a frame needs for its LiDAR offset
 
 
-def camera_sigma(rec, q: QaInputs, min_gcps: int = 3) -> dict[str, float]:
-    """Per image name: the 1-sigma 3D uncertainty (m) of the camera centre that the GCP
-    observations leave, the model moving as one body (module docstring); empty with fewer
-    than ``min_gcps`` GCPs seen twice. First order in the similarity's 7 parameters
-    (rotation vector, translation, log scale; about the GCPs' centroid), written out here:
-    pycolmap's ``estimate_ba_covariance`` does not see constant points (camera sigmas of 1-3 m
-    on the GCP-held problem)."""
-    views = [(uv, iid, np.asarray(X, dtype=np.float64)) for _, v in sorted(q.gcps.items())
-             if len({iid for _, iid, _ in v}) >= 2 for uv, iid, X in v]  # fmt: skip
-    if len({tuple(X) for _, _, X in views}) < min_gcps:
-        return {}
-    c = np.mean([X for _, _, X in views], axis=0)
+def gcp_views(q: QaInputs) -> list[tuple]:
+    """The (uv, image id, surveyed xyz) observations of the GCPs seen in two or more frames."""
+    return [(uv, iid, np.asarray(X, dtype=np.float64)) for _, v in sorted(q.gcps.items())
+            if len({iid for _, iid, _ in v}) >= 2 for uv, iid, X in v]  # fmt: skip
+
+
+def gcp_jacobian(rec, views, c: np.ndarray, S: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(J, r) of the GCP observations ``views`` when the whole model moves as one body: r the
+    reprojection residuals (projected - observed, px, stacked u, v) of the model moved by the
+    similarity ``S`` (4x4, default none), J their derivative in a further similarity of 7
+    parameters (rotation vector, translation, log scale; about ``c``) composed after it.
+    Views behind a camera are left out. First order, written out: pycolmap's
+    ``estimate_ba_covariance`` does not see constant points."""
+    from .icp import sim3_from_matrix
+
+    s, Rs, ts = sim3_from_matrix(S) if S is not None else (1.0, np.eye(3), np.zeros(3))
     rows, res = [], []
     for uv, iid, X in views:
         im = rec.images[iid]
         T = im.cam_from_world()
-        R = T.rotation.matrix()
-        p = R @ X + np.asarray(T.translation)
-        xy = im.project_point(X)
-        if xy is None or p[2] <= 0:
+        # Moving the model by S moves its cameras: world -> camera is p ~ R Rs^T (X - ts) + s t.
+        R = T.rotation.matrix() @ Rs.T
+        p = R @ X + s * np.asarray(T.translation) - R @ ts
+        if p[2] <= 0:
             continue
         cam = rec.cameras[im.camera_id]  # PINHOLE: the model is undistorted
         fx, fy = float(cam.focal_length_x), float(cam.focal_length_y)
+        cx, cy = float(cam.principal_point_x), float(cam.principal_point_y)
         duv_dp = np.array([[fx / p[2], 0.0, -fx * p[0] / p[2] ** 2], [0.0, fy / p[2], -fy * p[1] / p[2] ** 2]])
-        # Moving the model by S is moving the fixed GCP by S^-1: dX = -(w x (X-c) + t + l (X-c)).
+        # Moving the model by U is moving the fixed GCP by U^-1: dX = -(w x (X-c) + t + l (X-c)).
         dX = np.hstack([_skew(X - c), -np.eye(3), -(X - c)[:, None]])
         rows.append(duv_dp @ R @ dX)
-        res.append(np.asarray(xy) - np.asarray(uv))
-    if len(rows) < 4:
+        res.append(np.array([fx * p[0] / p[2] + cx, fy * p[1] / p[2] + cy]) - np.asarray(uv))
+    if not rows:
+        return np.zeros((0, 7)), np.zeros(0)
+    return np.concatenate(rows), np.concatenate(res)
+
+
+def camera_sigma(rec, q: QaInputs, min_gcps: int = 3) -> dict[str, float]:
+    """Per image name: the 1-sigma 3D uncertainty (m) of the camera centre that the GCP
+    observations leave, the model moving as one body (module docstring); empty with fewer
+    than ``min_gcps`` GCPs seen twice. First order in the similarity's 7 parameters
+    (:func:`gcp_jacobian`, about the GCPs' centroid), pixel noise their RMS residual."""
+    views = gcp_views(q)
+    if len({tuple(X) for _, _, X in views}) < min_gcps:
         return {}
-    J = np.concatenate(rows)
-    r = np.concatenate(res)
+    c = np.mean([X for _, _, X in views], axis=0)
+    J, r = gcp_jacobian(rec, views, c)
+    if len(r) < 8:
+        return {}
     dof = max(len(r) - 7, 1)
     # einsum, not BLAS: the figure goes into frames.csv, and a BLAS sum split over another
     # number of threads would change its last bits (and the MANIFEST) between processes.
