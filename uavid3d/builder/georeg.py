@@ -50,6 +50,7 @@ from ..mvs.qa import distance_stats
 from ..store import atomic_write_bytes, atomic_write_json
 from . import georeg_qa
 from .georeg_ba import gcp_bundle_adjustment
+from .georeg_gauge import joint_gauge
 from .georeg_init import flightlog_init, gcp_init
 from .icp import (
     apply_sim3,
@@ -85,6 +86,15 @@ PRESETS = {
         "refine_max_scale_change": 0.02,
         # The final bundle adjustment held by the GCPs (georeg_ba): Cauchy loss scale.
         "ba_loss_scale_px": 1.0,
+        # Then, with "joint", the model's gauge from the GCPs and the LiDAR together (georeg_gauge),
+        # kept where the GCPs' chi-square rises by at most this quantile of chi2(7). Not the
+        # default: over the README's 20 geometry builds it helped flat-urban and hurt
+        # hilly-mixed (docs/conventions.md, "Geometry QA"); "gcp" keeps the adjustment's gauge.
+        "gauge": "gcp",
+        "gauge_chi2_p": 0.99,
+        "gauge_min_sigma_px": 0.3,
+        "gauge_iterations": 15,
+        "gauge_tukey": 3.0,
         **_POINTS,
         "gcp_ransac_m": 1.0,
         "flightlog_ransac_m": 6.0,
@@ -385,11 +395,19 @@ class _Run:
                                    loss_scale_px=self.conf["ba_loss_scale_px"])  # fmt: skip
         if ba["ran"]:
             self.say(f"GCP bundle adjustment: {ba['gcps']} GCPs, cameras moved {ba['camera_shift_median_m']:.3f} m (median)")
+        gauge = {"ran": False, "why": f"gauge: {self.conf['gauge']}"}
+        if ba["ran"] and self.conf["gauge"] == "joint":
+            gauge = joint_gauge(self.rec, q, self.conf, min_gcps=int(limits["min_gcps"]))
+            if gauge["ran"]:
+                self.say(f"gauge from the GCPs and the LiDAR: cameras moved {gauge['camera_shift_median_m']:.3f} m "
+                         f"(median), GCP chi-square +{gauge['gcp_chi2_rise']:.1f}"
+                         + ("" if gauge["accepted"] else f" > {gauge['gcp_chi2_limit']:.1f}: kept the GCPs' own"))
         per_seq, frames = georeg_qa.residuals(self.rec, q)
         for seq, r in georeg_qa.registration(self.rec, q).items():
             per_seq.setdefault(seq, {"frames": 0}).update(r)
         failures = {k: v for k, v in georeg_qa.gate(per_seq, limits).items() if v}
         self.report["qa"] = {"thresholds": limits, "sequences": per_seq, "repairs": actions, "bundle_adjustment": ba,
+                             "gauge": gauge,
                              "passed": not failures, "failures": failures}  # fmt: skip
         self.report["frame_quality"] = georeg_qa.frame_quality(frames)
         self.report["agl_m"] = self.agl_world()

@@ -207,6 +207,8 @@ class GeorefSpec:
     icp_voxels: list[float] | None = None
     sor_neighbors: int | None = None
     sor_std_ratio: float | None = None
+    # The final gauge: "gcp" (the GCPs alone, the preset's default) or "joint" (GCPs and LiDAR).
+    gauge: Literal["joint", "gcp"] | None = None
 
 
 @dataclass

@@ -95,7 +95,7 @@ def _georeg_conf(r: Recipe) -> dict:
 
     conf = dict(PRESETS[r.georef.preset])
     for k, v in (("icp_voxels", r.georef.icp_voxels), ("sor_neighbors", r.georef.sor_neighbors),
-                 ("sor_std_ratio", r.georef.sor_std_ratio)):  # fmt: skip
+                 ("sor_std_ratio", r.georef.sor_std_ratio), ("gauge", r.georef.gauge)):  # fmt: skip
         if v is not None:
             conf[k] = v
     return conf
