@@ -312,3 +312,50 @@ def test_camera_sigma_needs_three_gcps():
     q = QaInputs(np.zeros((0, 3)), np.zeros((0, 3)), None,
                  gcps={f"g{k}": [(rec.images[i].project_point(x), i, x) for i in ids[:2]] for k, x in enumerate(X)})
     assert camera_sigma(rec, q) == {}
+
+
+def test_the_lidar_offset_is_measured_on_well_triangulated_points():
+    """``well_triangulated`` against its definition (the widest angle between two rays of a
+    track, computed here pair by pair), and the per-frame LiDAR offset: measured on the wide
+    points where a frame has ``MIN_POINTS`` of them, so that points seen under narrow angles
+    (moved 2 cm off the LiDAR here) do not move it; a frame with too few wide points keeps
+    the median of all its points."""
+    from scipy.spatial import cKDTree
+
+    from uavid3d.builder import georeg_qa
+    from uavid3d.builder.georeg_qa import QaInputs, residuals, well_triangulated
+
+    rec = synthetic_reconstruction(8, 600, seed=5)
+    ids = np.array(sorted(rec.points3D))
+    C = {i: rec.images[i].projection_center() for i in rec.reg_image_ids()}
+
+    def widest(p):
+        X = rec.points3D[int(p)].xyz
+        r = [(X - C[el.image_id]) / np.linalg.norm(X - C[el.image_id]) for el in rec.points3D[int(p)].track.elements]
+        return max(np.degrees(np.arccos(np.clip(a @ b, -1, 1))) for a in r for b in r)
+
+    ang = np.array([widest(p) for p in ids])
+    lim = float(np.quantile(ang, 0.6))  # 60 % narrow: most frames' median moves
+    wide = well_triangulated(rec, ids, lim)
+    np.testing.assert_array_equal(wide, ang >= lim - 1e-9)
+    assert well_triangulated(rec, ids, 0.0).all()
+    lidar = np.array([rec.points3D[int(p)].xyz for p in ids])
+    for p in ids[~wide]:
+        rec.points3D[int(p)].xyz = rec.points3D[int(p)].xyz + [0.0, 0.0, 0.02]
+    names = {rec.images[i].name for i in rec.reg_image_ids()}
+    q = QaInputs(lidar, np.tile([0.0, 0.0, 1.0], (len(ids), 1)), cKDTree(lidar), point_ids=ids,
+                 sequence_of=dict.fromkeys(names, "seq1"))  # fmt: skip
+    _, plain = residuals(rec, q)
+    _, strong = residuals(rec, dataclasses.replace(q, strong=wide))
+    seen = {rec.images[i].name: [k for k, p in enumerate(ids) if any(el.image_id == i for el in rec.points3D[int(p)].track.elements)]
+            for i in rec.reg_image_ids()}  # fmt: skip
+    for name, ks in seen.items():
+        n_wide = int(wide[ks].sum())
+        expect_all = float(np.median(np.where(wide[ks], 0.0, 0.02)))
+        assert plain[name]["lidar_offset_m"] == pytest.approx(expect_all, abs=1e-9)
+        if n_wide >= georeg_qa.MIN_POINTS:
+            assert strong[name]["lidar_offset_m"] == pytest.approx(0.0, abs=1e-9) and strong[name]["points"] == n_wide
+        else:
+            assert strong[name]["lidar_offset_m"] == pytest.approx(expect_all, abs=1e-9)
+    assert any(plain[n]["lidar_offset_m"] > 0.01 for n in seen)  # the narrow points did move it
+    assert all(int(wide[ks].sum()) >= georeg_qa.MIN_POINTS for ks in seen.values())  # and not these

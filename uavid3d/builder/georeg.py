@@ -91,6 +91,9 @@ PRESETS = {
         # default: over the README's 20 geometry builds it helped flat-urban and hurt
         # hilly-mixed (docs/conventions.md, "Geometry QA"); "gcp" keeps the adjustment's gauge.
         "gauge": "gcp",
+        # The per-frame LiDAR offsets of the checks are measured on the SfM points seen under at
+        # least this triangulation angle, where a frame has enough of them (georeg_qa).
+        "qa_min_tri_angle_deg": 8.0,
         "gauge_chi2_p": 0.99,
         "gauge_min_sigma_px": 0.3,
         "gauge_iterations": 15,
@@ -432,8 +435,9 @@ class _Run:
         if g.flightlog is not None:
             fl = flightlog_positions(self.recipe, self.frames_info, self.shift,
                                      names={rec.images[i].name for i in rec.reg_image_ids()})  # fmt: skip
+        strong = georeg_qa.well_triangulated(rec, ids, float(self.conf["qa_min_tri_angle_deg"]))
         return georeg_qa.QaInputs(self.lidar_stable, self.lidar_stable_normals, cKDTree(self.lidar_stable),
-                                  gcps, fl, np.asarray(ids), seq_of)  # fmt: skip
+                                  gcps, fl, np.asarray(ids), seq_of, strong)  # fmt: skip
 
     def agl_world(self) -> dict:
         """AGL of the final (world-frame) cameras over the LiDAR ground."""

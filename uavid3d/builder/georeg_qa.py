@@ -44,7 +44,7 @@ import numpy as np
 from .icp import apply_sim3, robust_refine, sim3_from_matrix, sim3_to_matrix
 
 __all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "registration", "gate", "split_and_realign",
-           "frame_quality", "camera_sigma", "gcp_views", "gcp_jacobian"]
+           "frame_quality", "camera_sigma", "gcp_views", "gcp_jacobian", "well_triangulated"]
 
 # Bounds of a publishable geometry (recipe: georef.qa). The flight-log bound is loose on
 # purpose: GPS is metres off frame to frame (white noise plus a wandering bias), while a
@@ -67,6 +67,30 @@ class QaInputs:
     flightlog: dict = field(default_factory=dict)
     point_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     sequence_of: dict = field(default_factory=dict)
+    strong: np.ndarray | None = None  # per point id: seen under a wide triangulation angle
+
+
+def well_triangulated(rec, point_ids, min_angle_deg: float) -> np.ndarray:
+    """Per id of ``point_ids``: whether the point is seen under a triangulation angle (the
+    widest between two of its rays) of at least ``min_angle_deg``. The per-frame LiDAR offset
+    is measured on these points where a frame has ``MIN_POINTS`` of them. Why: with the *true*
+    cameras, the tracks of hilly-mixed passes seen under 2-4 deg triangulated 0.3-0.6 m short
+    (under 2 deg 1.7 m, 4-8 deg up to 0.27 m, 8 deg and more within 0.07 m; README, the geometry
+    gate): narrow angles measure the triangulation, not the cameras."""
+    ids = np.asarray(point_ids, dtype=np.int64)
+    ok = np.ones(len(ids), bool)
+    if min_angle_deg <= 0 or len(ids) == 0:
+        return ok
+    centre = {int(i): rec.images[i].projection_center() for i in rec.reg_image_ids()}
+    cos_lim = np.cos(np.radians(min_angle_deg))
+    for k, pid in enumerate(ids):
+        if not rec.exists_point3D(int(pid)):
+            continue
+        p = rec.points3D[int(pid)]
+        r = p.xyz - np.array([centre[int(el.image_id)] for el in p.track.elements])
+        r /= np.linalg.norm(r, axis=1, keepdims=True)
+        ok[k] = np.min(np.einsum("ik,jk->ij", r, r)) <= cos_lim
+    return ok
 
 
 def _point_to_plane(q: QaInputs, xyz: np.ndarray) -> np.ndarray:
@@ -107,7 +131,10 @@ def _gcp_ground_errors(rec, q: QaInputs) -> dict[str, list[tuple[str, float, flo
 def residuals(rec, q: QaInputs) -> tuple[dict, dict]:
     """(per sequence, per frame) residuals of the world-frame model ``rec``."""
     images = {rec.images[i].name: rec.images[i] for i in rec.reg_image_ids()}
-    pids = [int(p) for p in q.point_ids if rec.exists_point3D(int(p))]
+    ok = [rec.exists_point3D(int(p)) for p in q.point_ids]
+    pids = [int(p) for p, o in zip(q.point_ids, ok, strict=True) if o]
+    strong = (np.asarray(q.strong)[np.asarray(ok, bool)] if q.strong is not None and len(ok)
+              else np.ones(len(pids), bool))  # fmt: skip
     d = _point_to_plane(q, np.array([rec.points3D[p].xyz for p in pids]).reshape(-1, 3))
     seen: dict[int, list[int]] = {}
     for k, p in enumerate(pids):
@@ -118,6 +145,8 @@ def residuals(rec, q: QaInputs) -> tuple[dict, dict]:
     frames: dict[str, dict] = {}
     for name, im in sorted(images.items()):
         idx = sorted(set(seen.get(im.image_id, [])))
+        wide = [k for k in idx if strong[k]]
+        idx = wide if len(wide) >= MIN_POINTS else idx  # too few: all of its points, as before
         px = [e[1] for e in gcp.get(name, [])]
         frames[name] = {"lidar_offset_m": float(np.median(d[idx])) if len(idx) >= MIN_POINTS else None,
                         "points": len(idx), "gcp_reproj_px": float(np.median(px)) if px else None,
