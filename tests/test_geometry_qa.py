@@ -359,3 +359,32 @@ def test_the_lidar_offset_is_measured_on_well_triangulated_points():
             assert strong[name]["lidar_offset_m"] == pytest.approx(expect_all, abs=1e-9)
     assert any(plain[n]["lidar_offset_m"] > 0.01 for n in seen)  # the narrow points did move it
     assert all(int(wide[ks].sum()) >= georeg_qa.MIN_POINTS for ks in seen.values())  # and not these
+
+
+def test_a_frame_the_gcps_disagree_with_is_refused_by_name():
+    """``gcp_frame_px``: GCPs observed at 0.7 px noise by every frame of a model; one camera
+    moved after the fact (as the last frames of a pass that curl away) reprojects them pixels
+    off, and the gate names that frame; the untouched model passes the bound."""
+    import pycolmap
+
+    from uavid3d.builder.georeg_qa import QaInputs, gate, residuals
+
+    rec = synthetic_reconstruction(8, 300, seed=2)
+    ids = sorted(rec.reg_image_ids())
+    rng = np.random.default_rng(0)
+    X = np.array([rec.points3D[p].xyz for p in sorted(rec.points3D)[:6]])
+    gcps = {f"g{k}": [(rec.images[i].project_point(x) + rng.normal(0, 0.7, 2), i, x) for i in ids
+                      if rec.images[i].project_point(x) is not None] for k, x in enumerate(X)}  # fmt: skip
+    names = {rec.images[i].name for i in ids}
+    q = QaInputs(np.zeros((0, 3)), np.zeros((0, 3)), None, gcps=gcps, sequence_of=dict.fromkeys(names, "seq1"))
+    per, frames = residuals(rec, q)
+    assert per["seq1"]["gcp_frame_px_max"] < 2.5
+    assert not [ln for ln in gate(per, {})["seq1"] if "GCP reprojection" in ln]
+    bad = rec.images[ids[3]]
+    T = bad.cam_from_world()
+    rec.frames[bad.frame_id].set_cam_from_world(bad.camera_id, pycolmap.Rigid3d(T.rotation, T.translation + [0.05, 0.0, 0.0]))
+    per, frames = residuals(rec, q)
+    assert frames[bad.name]["gcp_reproj_px"] > 2.5
+    lines = [ln for ln in gate(per, {})["seq1"] if "GCP reprojection" in ln]
+    assert lines == [f"{bad.name}: GCP reprojection {frames[bad.name]['gcp_reproj_px']:.2f} px > 2.5 px"]
+    assert not [ln for ln in gate(per, {"gcp_frame_px": 1e3})["seq1"] if "GCP reprojection" in ln]

@@ -49,8 +49,8 @@ __all__ = ["QA_DEFAULTS", "QaInputs", "qa_limits", "residuals", "registration", 
 # Bounds of a publishable geometry (recipe: georef.qa). The flight-log bound is loose on
 # purpose: GPS is metres off frame to frame (white noise plus a wandering bias), while a
 # wrongly merged sequence is off by tens of metres.
-QA_DEFAULTS = {"lidar_offset_m": 0.3, "gcp_rmse_m": 0.2, "flightlog_max_m": 5.0, "min_gcps": 3,
-               "camera_sigma_m": None,  # None: reported, not gated
+QA_DEFAULTS = {"lidar_offset_m": 0.3, "gcp_rmse_m": 0.2, "gcp_frame_px": 2.5, "flightlog_max_m": 5.0,
+               "min_gcps": 3, "camera_sigma_m": None,  # None: reported, not gated
                "min_registered_fraction": 0.5}
 
 
@@ -241,6 +241,9 @@ def _sequence_figures(q, names, frames, d, seen, images, gcp) -> dict:
            "gcps": len({e[0] for e in g}), "gcp_observations": len(g),
            "gcp_rmse_m": float(np.sqrt(np.mean([e[2] ** 2 for e in g]))) if g else None,
            "gcp_rmse_px": float(np.sqrt(np.mean([e[1] ** 2 for e in g]))) if g else None}  # fmt: skip
+    px = [(frames[n]["gcp_reproj_px"], n) for n in names if frames[n]["gcp_reproj_px"] is not None]
+    if px:
+        out["gcp_frame_px_max"], out["gcp_frame_px_worst"] = max(px)
     sig = [frames[n]["camera_sigma_m"] for n in names if frames[n].get("camera_sigma_m") is not None]
     if sig:
         out["camera_sigma_median_m"], out["camera_sigma_max_m"] = float(np.median(sig)), float(np.max(sig))
@@ -292,6 +295,8 @@ def gate(per_seq: dict, thresholds) -> dict[str, list[str]]:
             bad.append(f"SfM->LiDAR offset up to {_fmt(s.get('lidar_offset_max_m'))} m > {t['lidar_offset_m']} m")
         if s.get("gcp_rmse_m") is not None and s["gcps"] >= t["min_gcps"] and s["gcp_rmse_m"] > t["gcp_rmse_m"]:
             bad.append(f"GCP RMSE {s['gcp_rmse_m']:.3f} m > {t['gcp_rmse_m']} m ({s['gcps']} GCPs)")
+        if s.get("gcp_frame_px_max") is not None and s["gcp_frame_px_max"] > t["gcp_frame_px"]:
+            bad.append(f"{s['gcp_frame_px_worst']}: GCP reprojection {s['gcp_frame_px_max']:.2f} px > {t['gcp_frame_px']} px")
         if t.get("camera_sigma_m") is not None and s.get("camera_sigma_max_m", 0.0) > t["camera_sigma_m"]:
             bad.append(f"GCP-limited camera sigma up to {s['camera_sigma_max_m']:.3f} m > {t['camera_sigma_m']} m")
         for k in ("flightlog_max_dxy_m", "flightlog_max_dz_m"):

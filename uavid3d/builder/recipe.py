@@ -191,6 +191,7 @@ class GeoQaSpec:
 
     lidar_offset_m: float | None = None  # any frame: median signed point-to-plane distance, stable classes
     gcp_rmse_m: float | None = None  # per sequence: GCP reprojection errors on the ground (m)
+    gcp_frame_px: float | None = None  # any frame: median reprojection error of its GCPs (px)
     flightlog_max_m: float | None = None  # any frame, horizontal or vertical (bias removed)
     min_gcps: int | None = None  # fewer GCPs: no GCP bound and no GCP bundle adjustment
     camera_sigma_m: float | None = None  # any frame: GCP-limited camera-centre sigma (default: not gated)
