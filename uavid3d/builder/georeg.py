@@ -91,13 +91,13 @@ PRESETS = {
         # default: over the README's 20 geometry builds it helped flat-urban and hurt
         # hilly-mixed (docs/conventions.md, "Geometry QA"); "gcp" keeps the adjustment's gauge.
         "gauge": "gcp",
-        # The per-frame LiDAR offsets of the checks are measured on the SfM points seen under at
-        # least this triangulation angle, where a frame has enough of them (georeg_qa).
-        "qa_min_tri_angle_deg": 8.0,
         "gauge_chi2_p": 0.99,
         "gauge_min_sigma_px": 0.3,
         "gauge_iterations": 15,
         "gauge_tukey": 3.0,
+        # The per-frame LiDAR offsets of the checks are measured on the SfM points seen under at
+        # least this triangulation angle, where a frame has enough of them (georeg_qa).
+        "qa_min_tri_angle_deg": 8.0,
         **_POINTS,
         "gcp_ransac_m": 1.0,
         "flightlog_ransac_m": 6.0,

@@ -29,7 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from .georeg_qa import QaInputs, gcp_jacobian, gcp_views
-from .icp import _rotvec, _thin, apply_sim3, pycolmap_sim3
+from .icp import _rotvec, _thin, apply_sim3, point_to_plane_system, pycolmap_sim3
 
 __all__ = ["joint_gauge"]
 
@@ -40,18 +40,6 @@ def _sim3_step(x: np.ndarray, c: np.ndarray) -> np.ndarray:
     U[:3, :3] = np.exp(x[6]) * _rotvec(x[:3])
     U[:3, 3] = c + x[3:6] - U[:3, :3] @ c
     return U
-
-
-def _lidar_rows(P, q: QaInputs, c, dmax, sigma, tukey) -> tuple[np.ndarray, np.ndarray]:
-    """Tukey-weighted normal equations (A, b) of the point-to-plane residuals of world points P."""
-    dd, nn = q.tree.query(P, distance_upper_bound=dmax, workers=1)
-    ok = np.isfinite(dd)
-    P, L, n = P[ok], q.lidar[nn[ok]], q.normals[nn[ok]]
-    r = np.einsum("ij,ij->i", P - L, n) / sigma
-    w = np.where(np.abs(r) < tukey, (1 - (r / tukey) ** 2) ** 2, 0.0)
-    pc = P - c
-    J = np.c_[np.cross(pc, n), n, np.einsum("ij,ij->i", n, pc)] / sigma
-    return np.einsum("ki,k,kj->ij", J, w, J), -np.einsum("ki,k,k->i", J, w, r)
 
 
 def _gcp_fit(rec, views, c, iterations: int) -> np.ndarray:
@@ -71,7 +59,8 @@ def _joint(rec, views, c, xyz, q, conf, sigma_px, sl, tukey, voxel) -> np.ndarra
     S = np.eye(4)
     for dmax in conf["refine_dists_m"]:
         for _ in range(int(conf["gauge_iterations"])):
-            A, b = _lidar_rows(_thin(apply_sim3(S, xyz), voxel), q, c, float(dmax), sl, tukey)
+            A, b, _, _ = point_to_plane_system(_thin(apply_sim3(S, xyz), voxel), q.lidar, q.normals, q.tree,
+                                               float(dmax), sl, tukey, c=c)  # fmt: skip
             J, r = gcp_jacobian(rec, views, c, S)
             A = A + np.einsum("ki,kj->ij", J, J) / sigma_px**2
             b = b - np.einsum("ki,k->i", J, r) / sigma_px**2

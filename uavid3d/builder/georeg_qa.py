@@ -174,8 +174,6 @@ def gcp_jacobian(rec, views, c: np.ndarray, S: np.ndarray | None = None) -> tupl
     parameters (rotation vector, translation, log scale; about ``c``) composed after it.
     Views behind a camera are left out. First order, written out: pycolmap's
     ``estimate_ba_covariance`` does not see constant points."""
-    from .icp import sim3_from_matrix
-
     s, Rs, ts = sim3_from_matrix(S) if S is not None else (1.0, np.eye(3), np.zeros(3))
     rows, res = [], []
     for uv, iid, X in views:

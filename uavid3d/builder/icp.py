@@ -150,17 +150,8 @@ def robust_refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, ini
     n_used = 0
     for dmax in dists:
         for _ in range(iterations):
-            P = _thin(apply_sim3(M, src), voxel)
-            dd, nn = tree.query(P, distance_upper_bound=dmax, workers=1)
-            ok = np.isfinite(dd)
-            P, q, n = P[ok], tgt[nn[ok]], tgt_normals[nn[ok]]
-            c = P.mean(0) if len(P) else np.zeros(3)
-            pc = P - c
-            r = np.einsum("ij,ij->i", P - q, n) / sigma_lidar
-            w = np.where(np.abs(r) < tukey, (1 - (r / tukey) ** 2) ** 2, 0.0)
-            J = np.c_[np.cross(pc, n), n, np.einsum("ij,ij->i", n, pc)] / sigma_lidar
-            A = (J * w[:, None]).T @ J
-            b = -(J * w[:, None]).T @ r
+            A, b, c, n_used = point_to_plane_system(_thin(apply_sim3(M, src), voxel), tgt, tgt_normals, tree,
+                                                    dmax, sigma_lidar, tukey)  # fmt: skip
             if use_gcp:
                 Gp = apply_sim3(M, gcp_src)
                 gc = Gp - c
@@ -178,7 +169,6 @@ def robust_refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, ini
             U[:3, :3] = (1 + sig) * _rotvec(x[:3])
             U[:3, 3] = c + x[3:6] - U[:3, :3] @ c
             M = U @ M
-            n_used = int((w > 0).sum())
             if np.linalg.norm(x) < 1e-9:
                 break
     kind = "robust point-to-plane (Tukey)" + (f" + {anchors}" if use_gcp else "")
@@ -192,6 +182,24 @@ def robust_refine(src: np.ndarray, tgt: np.ndarray, tgt_normals: np.ndarray, ini
         rep["rejected"] = f"robust cost rose from {c0:.4g} to {c1:.4g}; kept the start"
         M = np.asarray(init, dtype=np.float64).copy()
     return M, {**rep, "scale": sim3_from_matrix(M)[0]}
+
+
+def point_to_plane_system(P, tgt, tgt_normals, tree, dmax: float, sigma: float, tukey: float, c=None):
+    """(A, b, c, used): the Tukey-weighted Gauss-Newton system of the point-to-plane distances
+    of points ``P`` to the plane of their nearest ``tgt`` point within ``dmax`` (residuals over
+    ``sigma``, Tukey at ``tukey``), in a similarity's 7 parameters (rotation vector,
+    translation, log scale) about ``c`` (default: the centroid of the points in range), and
+    how many residuals carry weight."""
+    dd, nn = tree.query(P, distance_upper_bound=dmax, workers=1)
+    ok = np.isfinite(dd)
+    P, q, n = P[ok], tgt[nn[ok]], tgt_normals[nn[ok]]
+    if c is None:
+        c = P.mean(0) if len(P) else np.zeros(3)
+    pc = P - c
+    r = np.einsum("ij,ij->i", P - q, n) / sigma
+    w = np.where(np.abs(r) < tukey, (1 - (r / tukey) ** 2) ** 2, 0.0)
+    J = np.c_[np.cross(pc, n), n, np.einsum("ij,ij->i", n, pc)] / sigma
+    return (J * w[:, None]).T @ J, -(J * w[:, None]).T @ r, c, int((w > 0).sum())
 
 
 def refine_cost(M, src, tgt, tgt_normals, *, dmax, sigma_lidar, tukey, voxel, tree, points=None) -> float:
