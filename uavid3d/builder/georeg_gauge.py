@@ -42,28 +42,23 @@ def _sim3_step(x: np.ndarray, c: np.ndarray) -> np.ndarray:
     return U
 
 
-def _gcp_fit(rec, views, c, iterations: int) -> np.ndarray:
-    """The similarity that fits the GCP observations alone (Gauss-Newton from none)."""
+def _fit(rec, views, c, conf, sigma_px: float = 1.0, lidar=None) -> np.ndarray:
+    """Gauss-Newton for the similarity: the GCP reprojections (at ``sigma_px``) and, with
+    ``lidar`` = (SfM points, QaInputs), their point-to-plane distances, coarse to fine in the
+    LiDAR search distance."""
     S = np.eye(4)
-    for _ in range(iterations):
-        J, r = gcp_jacobian(rec, views, c, S)
-        x = np.linalg.lstsq(np.einsum("ki,kj->ij", J, J), -np.einsum("ki,k->i", J, r), rcond=None)[0]
-        S = _sim3_step(x, c) @ S
-        if np.linalg.norm(x) < 1e-10:
-            break
-    return S
-
-
-def _joint(rec, views, c, xyz, q, conf, sigma_px, sl, tukey, voxel) -> np.ndarray:
-    """Gauss-Newton on both terms, coarse to fine in the LiDAR search distance."""
-    S = np.eye(4)
-    for dmax in conf["refine_dists_m"]:
+    for dmax in conf["refine_dists_m"] if lidar is not None else [None]:
         for _ in range(int(conf["gauge_iterations"])):
-            A, b, _, _ = point_to_plane_system(_thin(apply_sim3(S, xyz), voxel), q.lidar, q.normals, q.tree,
-                                               float(dmax), sl, tukey, c=c)  # fmt: skip
             J, r = gcp_jacobian(rec, views, c, S)
-            A = A + np.einsum("ki,kj->ij", J, J) / sigma_px**2
-            b = b - np.einsum("ki,k->i", J, r) / sigma_px**2
+            A = np.einsum("ki,kj->ij", J, J) / sigma_px**2
+            b = -np.einsum("ki,k->i", J, r) / sigma_px**2
+            if lidar is not None:
+                xyz, q = lidar
+                Al, bl, _, _ = point_to_plane_system(_thin(apply_sim3(S, xyz), float(conf["refine_voxel_m"])),
+                                                     q.lidar, q.normals, q.tree, float(dmax),
+                                                     float(conf["refine_sigma_lidar_m"]),
+                                                     float(conf["gauge_tukey"]), c=c)  # fmt: skip
+                A, b = Al + A, bl + b
             x = np.linalg.lstsq(A, b, rcond=None)[0]
             S = _sim3_step(x, c) @ S
             if np.linalg.norm(x) < 1e-10:
@@ -89,14 +84,12 @@ def joint_gauge(rec, q: QaInputs, conf: dict, *, min_gcps: int = 3) -> dict:
     c = np.mean([X for _, _, X in views], axis=0)
     # The GCP-held gauge (the adjustment's, up to its robust loss) and the observations' pixel
     # noise there, floored so that a handful of lucky observations cannot outweigh the rest.
-    S_gcp = _gcp_fit(rec, views, c, int(conf["gauge_iterations"]))
+    S_gcp = _fit(rec, views, c, conf)
     _, r0 = gcp_jacobian(rec, views, c, S_gcp)
     dof = max(len(r0) - 7, 1)
     sigma_px = max(float(np.sqrt(np.einsum("i,i->", r0, r0) / dof)), float(conf["gauge_min_sigma_px"]))
     xyz = np.array([rec.points3D[p].xyz for p in pids])
-    sl = float(conf["refine_sigma_lidar_m"])
-    tukey, voxel = float(conf["gauge_tukey"]), float(conf["refine_voxel_m"])
-    S = _joint(rec, views, c, xyz, q, conf, sigma_px, sl, tukey, voxel)
+    S = _fit(rec, views, c, conf, sigma_px, lidar=(xyz, q))
     d_chi2 = _chi2(rec, views, c, S, sigma_px) - _chi2(rec, views, c, S_gcp, sigma_px)
     limit = float(chi2.ppf(float(conf["gauge_chi2_p"]), 7))
     C = np.array([rec.images[i].projection_center() for i in sorted(rec.reg_image_ids())])
